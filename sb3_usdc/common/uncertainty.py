@@ -1,0 +1,232 @@
+"""Epistemic, aleatoric and joint uncertainty of an ensemble of quantile critics (paper E20-E22).
+
+Pure functions work on torch tensors of per-member quantiles shaped ``(batch, n_critics, n_quantiles)``;
+:class:`UncertaintyTracker` keeps the running buffers of the last ``M`` values that E22 normalises with and
+that the critic vote (E31) takes its percentile from; :class:`UncertaintyEstimator` is the small, picklable
+object the safety filter calls (it is what :class:`~sb3_usdc.usdc.USDC` hands to every wrapped environment).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch as th
+
+from sb3_usdc.common.quantiles import member_cvar
+
+if TYPE_CHECKING:
+    from sb3_usdc.usdc.policies import USDCPolicy
+
+
+def epistemic_uncertainty(cvar: th.Tensor) -> th.Tensor:
+    """
+    sigma_EU (E20): standard deviation over ensemble members of each member's CVaR.
+
+    :param cvar: per-member CVaR, shape (..., n_critics)
+    :return: shape (...,); the population standard deviation (0 when all members agree)
+    """
+    return cvar.var(dim=-1, unbiased=False).sqrt()
+
+
+def aleatoric_uncertainty(quantiles: th.Tensor) -> th.Tensor:
+    """
+    sigma_AU (E21): mean over members of the standard deviation of each member's return distribution.
+
+    :param quantiles: per-member quantiles at the fixed midpoints, shape (..., n_critics, n_quantiles)
+        (equal probability mass ``1 / n_quantiles`` each)
+    :return: shape (...,)
+    """
+    return quantiles.var(dim=-1, unbiased=False).sqrt().mean(dim=-1)
+
+
+def tanh_normalize(x: np.ndarray, mean: float, std: float) -> np.ndarray:
+    """
+    U(x) of E22, read as ``0.5 * (tanh((x - mean) / std) + 1)`` with the running mean and std of the signal.
+
+    A buffer without spread (``std`` 0 or infinite, i.e. fewer than two values) gives 0.5.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    if not np.isfinite(std) or std <= 0.0:
+        return np.full_like(x, 0.5)
+    return 0.5 * (np.tanh((x - mean) / std) + 1.0)
+
+
+def joint_uncertainty(
+    sigma_au: np.ndarray, sigma_eu: np.ndarray, au_stats: tuple[float, float], eu_stats: tuple[float, float]
+) -> np.ndarray:
+    """
+    sigma_JU (E22): ``softmax(U(sigma_AU), U(sigma_EU)) . [sigma_AU, sigma_EU]``.
+
+    :param sigma_au: aleatoric uncertainty, shape (K,)
+    :param sigma_eu: epistemic uncertainty, shape (K,)
+    :param au_stats: running (mean, std) of sigma_AU
+    :param eu_stats: running (mean, std) of sigma_EU
+    :return: shape (K,)
+    """
+    u_au = tanh_normalize(sigma_au, *au_stats)
+    u_eu = tanh_normalize(sigma_eu, *eu_stats)
+    # softmax over the two scores, written for two inputs: w_au = 1 / (1 + exp(u_eu - u_au))
+    w_au = 1.0 / (1.0 + np.exp(u_eu - u_au))
+    return w_au * np.asarray(sigma_au, dtype=np.float64) + (1.0 - w_au) * np.asarray(sigma_eu, dtype=np.float64)
+
+
+class RunningBuffer:
+    """
+    The last ``size`` values of a scalar signal (a ring buffer), with mean, std and percentile.
+
+    :param size: capacity ``M``
+    """
+
+    def __init__(self, size: int):
+        if size < 1:
+            raise ValueError(f"RunningBuffer size must be >= 1, got {size}")
+        self.size = size
+        self.values = np.zeros(size, dtype=np.float64)
+        self.count = 0  # values ever added
+        self.pos = 0
+
+    def __len__(self) -> int:
+        return min(self.count, self.size)
+
+    @property
+    def filled(self) -> np.ndarray:
+        """The stored values (at most ``size``), oldest first."""
+        if self.count < self.size:
+            return self.values[: self.count]
+        return np.roll(self.values, -self.pos)
+
+    def add(self, values: np.ndarray) -> None:
+        """Append values (scalar or 1-D), overwriting the oldest once full."""
+        for value in np.atleast_1d(np.asarray(values, dtype=np.float64)):
+            self.values[self.pos] = value
+            self.pos = (self.pos + 1) % self.size
+            self.count += 1
+
+    def stats(self) -> tuple[float, float]:
+        """(mean, std) of the stored values; (0, inf) with fewer than two values."""
+        if len(self) < 2:
+            return 0.0, float("inf")
+        data = self.filled
+        return float(data.mean()), float(data.std())
+
+    def percentile(self, x: np.ndarray) -> np.ndarray:
+        """
+        Fraction of stored values that are <= ``x``, in [0, 1] (the percentile ``p`` of E31).
+
+        An empty buffer gives 0.5 (no evidence either way).
+        """
+        x = np.atleast_1d(np.asarray(x, dtype=np.float64))
+        if len(self) == 0:
+            return np.full(x.shape, 0.5)
+        data = np.sort(self.filled)
+        return np.searchsorted(data, x, side="right") / len(data)
+
+
+class UncertaintyTracker:
+    """
+    Running buffers of sigma_EU, sigma_AU and sigma_JU over the last ``M`` collected steps (E22).
+
+    :param buffer_size: ``M``
+    """
+
+    def __init__(self, buffer_size: int):
+        self.eu = RunningBuffer(buffer_size)
+        self.au = RunningBuffer(buffer_size)
+        self.ju = RunningBuffer(buffer_size)
+
+    def joint(self, sigma_au: np.ndarray, sigma_eu: np.ndarray) -> np.ndarray:
+        """sigma_JU of new values, normalised with the current buffers (E22)."""
+        return joint_uncertainty(sigma_au, sigma_eu, self.au.stats(), self.eu.stats())
+
+    def update(self, sigma_au: np.ndarray, sigma_eu: np.ndarray) -> np.ndarray:
+        """Compute sigma_JU with the current statistics, then add all three signals to their buffers."""
+        sigma_ju = self.joint(sigma_au, sigma_eu)
+        self.au.add(sigma_au)
+        self.eu.add(sigma_eu)
+        self.ju.add(sigma_ju)
+        return sigma_ju
+
+
+@dataclass
+class UncertaintyEstimate:
+    """
+    What the ensemble critic says about K (observation, action) pairs. All arrays have leading size K.
+
+    :param cvar: per-member CVaR_beta, shape (K, n_critics)
+    :param sigma_eu: epistemic uncertainty (E20)
+    :param sigma_au: aleatoric uncertainty (E21)
+    :param sigma_ju: joint uncertainty (E22)
+    :param ju_percentile: fraction of the running sigma_JU buffer that is <= sigma_ju, in [0, 1] (``p`` of E31)
+    """
+
+    cvar: np.ndarray
+    sigma_eu: np.ndarray
+    sigma_au: np.ndarray
+    sigma_ju: np.ndarray
+    ju_percentile: np.ndarray
+
+
+class UncertaintyEstimator:
+    """
+    Evaluates the ensemble critic of a USDC policy on (observation, action) pairs.
+
+    It holds the policy (for observation preprocessing, action scaling and the critic) and a tracker of the
+    running uncertainty buffers. It is picklable (torch modules and numpy arrays only), so it can be sent to the
+    workers of a ``SubprocVecEnv``; build it with :meth:`sb3_usdc.usdc.USDC.uncertainty_estimator`.
+
+    :param policy: a :class:`~sb3_usdc.usdc.policies.USDCPolicy` (or a copy of one)
+    :param tracker: the running buffers
+    :param cvar_beta: CVaR level beta
+    """
+
+    def __init__(self, policy: USDCPolicy, tracker: UncertaintyTracker, cvar_beta: float):
+        self.policy = policy
+        self.tracker = tracker
+        self.cvar_beta = cvar_beta
+
+    @th.no_grad()
+    def quantiles(self, observations: Any, actions: np.ndarray) -> th.Tensor:
+        """
+        Per-member quantiles for a batch of observations and env-space actions.
+
+        :param observations: a batch of observations (as a VecEnv returns them)
+        :param actions: env-space actions, shape (K, action_dim)
+        :return: shape (K, n_critics, n_quantiles)
+        """
+        obs_tensor, _ = self.policy.obs_to_tensor(observations)
+        scaled = self.policy.scale_action(np.asarray(actions, dtype=np.float32).reshape(len(actions), -1))
+        act_tensor = th.as_tensor(scaled, device=self.policy.device, dtype=th.float32)
+        return self.policy.critic(obs_tensor, act_tensor)
+
+    def evaluate_batch(self, observations: Any, actions: np.ndarray) -> UncertaintyEstimate:
+        """Uncertainty of K (observation, action) pairs given as a batch of K observations and K actions."""
+        quantiles = self.quantiles(observations, actions)
+        cvar = member_cvar(quantiles, self.cvar_beta)
+        sigma_eu = epistemic_uncertainty(cvar).cpu().numpy().astype(np.float64)
+        sigma_au = aleatoric_uncertainty(quantiles).cpu().numpy().astype(np.float64)
+        sigma_ju = self.tracker.joint(sigma_au, sigma_eu)
+        return UncertaintyEstimate(
+            cvar=cvar.cpu().numpy().astype(np.float64),
+            sigma_eu=sigma_eu,
+            sigma_au=sigma_au,
+            sigma_ju=sigma_ju,
+            ju_percentile=self.tracker.ju.percentile(sigma_ju),
+        )
+
+    def evaluate(self, observation: Any, actions: np.ndarray) -> UncertaintyEstimate:
+        """
+        Uncertainty of K candidate actions in one (unbatched) observation, e.g. ``[u_RL, u_CBF]``.
+
+        :param observation: one observation as the (non-vectorised) environment returns it
+        :param actions: env-space actions, shape (K, action_dim)
+        """
+        actions = np.asarray(actions, dtype=np.float32)
+        actions = actions.reshape(-1, actions.shape[-1])
+        n = len(actions)
+        if isinstance(observation, dict):
+            batch = {key: np.repeat(np.asarray(value)[None], n, axis=0) for key, value in observation.items()}
+        else:
+            batch = np.repeat(np.asarray(observation)[None], n, axis=0)
+        return self.evaluate_batch(batch, actions)

@@ -1,0 +1,102 @@
+"""Plain scene description consumed by the HOCBF safety filter.
+
+The environment (or any other simulator) fills a :class:`Scene` once per control step; the
+safety filter needs nothing else, so it can be tested on synthetic scenes without highway-env.
+
+Conventions (SI units, world frame, angles in radians):
+
+* ``ego_state = [x, y, v, phi]`` is the state of the kinematic bicycle of the paper (E23): ``(x, y)``
+  is the *reference point* whose velocity is ``v * (cos phi, sin phi)`` (the rear axle of E23, for
+  which ``phi_dot = v * tan(delta_f) / L``).
+* The ego envelope is three circles of radius ``ego_radius`` centred at
+  ``(x, y) + ego_circle_offsets[i] * (cos phi, sin phi)``: offsets are signed distances along the
+  heading from the reference point.
+* Obstacles are circles (three per surrounding vehicle) with centre, radius and the centre's
+  velocity over ground (``obstacle_velocities``, used for constant-velocity prediction).
+* Road-boundary points are points on the drivable-area edge near the ego (radius 0: the constraint
+  keeps each ego circle ``ego_radius`` away from them, E24).
+* ``action_low`` / ``action_high`` are the physical bounds ``[a_lon (m/s^2), delta_f (rad)]`` that
+  the normalised action ``[-1, 1]^2`` maps to linearly.
+* ``dt`` is the real duration of one control step (s), i.e. ``1 / policy_frequency``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Scene:
+    """
+    One control step's geometry for the safety filter (see the module docstring for conventions).
+
+    :param ego_state: ``[x, y, v, phi]`` of the E23 reference point, shape (4,)
+    :param wheelbase: wheelbase ``L`` (m)
+    :param ego_circle_offsets: signed offsets of the three ego circle centres along the heading (m), shape (3,)
+    :param ego_radius: radius of each ego circle (m)
+    :param obstacle_centers: obstacle circle centres (m), shape (K, 2)
+    :param obstacle_radii: obstacle circle radii (m), shape (K,)
+    :param obstacle_velocities: velocity of each obstacle centre (m/s), shape (K, 2)
+    :param boundary_points: road-boundary points near the ego (m), shape (B, 2)
+    :param action_low: physical lower bounds ``[a_lon, delta_f]``, shape (2,)
+    :param action_high: physical upper bounds ``[a_lon, delta_f]``, shape (2,)
+    :param dt: duration of one control step (s)
+    """
+
+    ego_state: np.ndarray
+    wheelbase: float
+    ego_circle_offsets: np.ndarray
+    ego_radius: float
+    obstacle_centers: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    obstacle_radii: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    obstacle_velocities: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    boundary_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    action_low: np.ndarray = field(default_factory=lambda: np.array([-5.0, -np.pi / 4]))
+    action_high: np.ndarray = field(default_factory=lambda: np.array([3.0, np.pi / 4]))
+    dt: float = 0.2
+
+    def __post_init__(self) -> None:
+        def as_array(name: str, shape: tuple[int | None, ...]) -> None:
+            value = np.asarray(getattr(self, name), dtype=np.float64)
+            if value.ndim != len(shape) or any(s is not None and s != v for s, v in zip(shape, value.shape)):
+                raise ValueError(f"Scene.{name} must have shape {shape} (None = any), got {value.shape}")
+            object.__setattr__(self, name, value)
+
+        as_array("ego_state", (4,))
+        as_array("ego_circle_offsets", (3,))
+        as_array("obstacle_centers", (None, 2))
+        as_array("obstacle_radii", (None,))
+        as_array("obstacle_velocities", (None, 2))
+        as_array("boundary_points", (None, 2))
+        as_array("action_low", (2,))
+        as_array("action_high", (2,))
+        n_obstacles = len(self.obstacle_centers)
+        if len(self.obstacle_radii) != n_obstacles or len(self.obstacle_velocities) != n_obstacles:
+            raise ValueError(
+                "Scene.obstacle_centers, obstacle_radii and obstacle_velocities must have the same length, "
+                f"got {n_obstacles}, {len(self.obstacle_radii)}, {len(self.obstacle_velocities)}"
+            )
+        if self.wheelbase <= 0 or self.ego_radius <= 0 or self.dt <= 0:
+            raise ValueError(
+                f"Scene.wheelbase, ego_radius and dt must be positive, got {self.wheelbase}, {self.ego_radius}, {self.dt}"
+            )
+        if np.any(self.action_low >= self.action_high):
+            raise ValueError(f"Scene.action_low must be below action_high, got {self.action_low} and {self.action_high}")
+
+    def ego_circle_centers(self) -> np.ndarray:
+        """Centres of the three ego circles (m), shape (3, 2)."""
+        x, y, _, phi = self.ego_state
+        heading = np.array([np.cos(phi), np.sin(phi)])
+        return np.array([x, y]) + self.ego_circle_offsets[:, None] * heading
+
+    def to_physical(self, action: np.ndarray) -> np.ndarray:
+        """Map a normalised action in ``[-1, 1]^2`` to ``[a_lon, delta_f]``."""
+        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        return self.action_low + 0.5 * (action + 1.0) * (self.action_high - self.action_low)
+
+    def to_normalized(self, physical: np.ndarray) -> np.ndarray:
+        """Map ``[a_lon, delta_f]`` back to ``[-1, 1]^2`` (inverse of :meth:`to_physical`)."""
+        physical = np.asarray(physical, dtype=np.float64)
+        return 2.0 * (physical - self.action_low) / (self.action_high - self.action_low) - 1.0
