@@ -1,5 +1,7 @@
 """sb3-usdc: uncertainty-aware safety-critical decision and control for Stable-Baselines3."""
 
+from sb3_usdc.dsac import DSAC
+from sb3_usdc.usdc import USDC
 from sb3_usdc.version import __version__
 
-__all__ = ["__version__"]
+__all__ = ["DSAC", "USDC", "__version__"]

@@ -89,7 +89,9 @@ class ObservationLayout:
         """Infer ``n_vehicles`` from a flat observation size, given ``n_waypoints``."""
         rest = size - len(EGO_FEATURES) - n_waypoints * len(WAYPOINT_FEATURES) - len(TASKS) - len(CONTROL_FEATURES)
         if rest <= 0 or rest % len(VEHICLE_FEATURES):
-            raise ValueError(f"an observation of size {size} does not fit the intersection layout with {n_waypoints} waypoints")
+            raise ValueError(
+                f"an observation of size {size} does not fit the intersection layout with {n_waypoints} waypoints"
+            )
         return cls(n_vehicles=rest // len(VEHICLE_FEATURES), n_waypoints=n_waypoints)
 
 

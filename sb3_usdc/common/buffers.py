@@ -1,0 +1,130 @@
+"""Replay buffers carrying one bootstrap mask per transition and ensemble member (paper E18)."""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
+from stable_baselines3.common.type_aliases import TensorDict
+from stable_baselines3.common.vec_env import VecNormalize
+
+
+class BootstrapReplayBufferSamples(NamedTuple):
+    observations: th.Tensor
+    actions: th.Tensor
+    next_observations: th.Tensor
+    dones: th.Tensor
+    rewards: th.Tensor
+    masks: th.Tensor  # (batch, n_critics), m_n ~ Bernoulli(p)
+    discounts: th.Tensor | None = None
+
+
+class DictBootstrapReplayBufferSamples(NamedTuple):
+    observations: TensorDict
+    actions: th.Tensor
+    next_observations: TensorDict
+    dones: th.Tensor
+    rewards: th.Tensor
+    masks: th.Tensor
+    discounts: th.Tensor | None = None
+
+
+class _BootstrapMasksMixin:
+    """
+    Draws ``m ~ Bernoulli(p)^N`` once per transition when it is added and returns it with every sample.
+
+    The masks live in ``self.masks`` (buffer_size, n_envs, n_critics), so they are saved and loaded with the
+    buffer (``save_replay_buffer`` / ``load_replay_buffer``). Sampling reuses SB3's ``_get_samples``: the
+    environment indices SB3 draws are reproduced by drawing them first from the same global numpy state.
+    """
+
+    buffer_size: int
+    n_envs: int
+    pos: int
+    to_torch: Any
+    samples_class: type
+
+    def _init_masks(self, n_critics: int, bootstrap_prob: float) -> None:
+        if n_critics < 1:
+            raise ValueError(f"n_critics must be >= 1, got {n_critics}")
+        if not 0.0 < bootstrap_prob <= 1.0:
+            raise ValueError(f"bootstrap_prob must be in (0, 1], got {bootstrap_prob}")
+        self.n_critics = n_critics
+        self.bootstrap_prob = bootstrap_prob
+        self.masks = np.ones((self.buffer_size, self.n_envs, n_critics), dtype=np.float32)
+
+    def add(self, *args: Any, **kwargs: Any) -> None:
+        # a fresh mask for the slot the parent's add() is about to fill
+        self.masks[self.pos] = np.random.random_sample((self.n_envs, self.n_critics)) < self.bootstrap_prob
+        super().add(*args, **kwargs)  # type: ignore[misc]
+
+    def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None):  # type: ignore[no-untyped-def]
+        state = np.random.get_state()
+        env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
+        np.random.set_state(state)  # the parent's _get_samples draws the very same env indices
+        masks = self.to_torch(self.masks[batch_inds, env_indices])
+        samples = super()._get_samples(batch_inds, env)  # type: ignore[misc]
+        return self.samples_class(*samples[:5], masks=masks, discounts=samples.discounts)
+
+
+class BootstrapReplayBuffer(_BootstrapMasksMixin, ReplayBuffer):
+    """
+    SB3 ``ReplayBuffer`` with per-member bootstrap masks (E18).
+
+    :param buffer_size: max number of transitions
+    :param observation_space: observation space
+    :param action_space: action space
+    :param device: torch device of the samples
+    :param n_envs: number of parallel environments
+    :param optimize_memory_usage: SB3's memory-efficient variant
+    :param handle_timeout_termination: treat timeouts as non-terminal
+    :param n_critics: ensemble size ``N`` (one mask per member)
+    :param bootstrap_prob: ``p`` of ``m_n ~ Bernoulli(p)``, in (0, 1]; 1 disables bootstrapping
+    """
+
+    samples_class = BootstrapReplayBufferSamples
+
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        device: th.device | str = "auto",
+        n_envs: int = 1,
+        optimize_memory_usage: bool = False,
+        handle_timeout_termination: bool = True,
+        n_critics: int = 5,
+        bootstrap_prob: float = 0.8,
+    ):
+        super().__init__(
+            buffer_size, observation_space, action_space, device, n_envs, optimize_memory_usage, handle_timeout_termination
+        )
+        self._init_masks(n_critics, bootstrap_prob)
+
+
+class DictBootstrapReplayBuffer(_BootstrapMasksMixin, DictReplayBuffer):
+    """
+    SB3 ``DictReplayBuffer`` with per-member bootstrap masks (E18); parameters as :class:`BootstrapReplayBuffer`.
+    """
+
+    samples_class = DictBootstrapReplayBufferSamples
+
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Dict,
+        action_space: spaces.Space,
+        device: th.device | str = "auto",
+        n_envs: int = 1,
+        optimize_memory_usage: bool = False,
+        handle_timeout_termination: bool = True,
+        n_critics: int = 5,
+        bootstrap_prob: float = 0.8,
+    ):
+        super().__init__(
+            buffer_size, observation_space, action_space, device, n_envs, optimize_memory_usage, handle_timeout_termination
+        )
+        self._init_masks(n_critics, bootstrap_prob)

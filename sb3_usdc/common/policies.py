@@ -1,0 +1,209 @@
+"""Ensemble quantile critic with fixed randomized priors (paper E16) and the SAC policy that uses it."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import BaseModel
+from stable_baselines3.common.preprocessing import get_action_dim, get_flattened_obs_dim, preprocess_obs
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, CombinedExtractor, FlattenExtractor
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from stable_baselines3.sac.policies import SACPolicy
+from torch import nn
+
+from sb3_usdc.common.attention import IntersectionAttentionExtractor
+from sb3_usdc.common.ensemble import create_ensemble_mlp
+
+
+def flat_observation_dim(observation_space: spaces.Space) -> int:
+    """Size of the flattened (preprocessed) observation, Dict spaces included."""
+    if isinstance(observation_space, spaces.Dict):
+        return sum(get_flattened_obs_dim(space) for space in observation_space.spaces.values())
+    return get_flattened_obs_dim(observation_space)
+
+
+class QuantileEnsembleCritic(BaseModel):
+    """
+    ``N`` distributional critics, each giving ``N_q`` quantiles of the return at the fixed midpoints, computed
+    in one batched pass. Member ``n`` is ``(O_n(s, a) + rho * F_n(s, a)) / (1 + rho)`` (E16): ``O_n`` is trained,
+    ``F_n`` is a fixed prior network of the same size, initialised independently per member and stored as
+    buffers (never trained; saved, loaded and copied to the target critic with the ``state_dict``).
+
+    The prior sees the flattened preprocessed observation (not the trainable features), so it is a fixed
+    function of ``(s, a)`` whatever the features extractor. Gradients w.r.t. the action flow through both parts.
+
+    :param observation_space: observation space
+    :param action_space: action space
+    :param net_arch: hidden layer sizes of every member (and of every prior)
+    :param features_extractor: features extractor of the trainable part
+    :param features_dim: its output size
+    :param activation_fn: activation function
+    :param normalize_images: whether to divide images by 255
+    :param n_critics: ensemble size ``N``
+    :param n_quantiles: quantiles per member ``N_q``
+    :param prior_scale: prior factor ``rho >= 0`` (0: no prior network)
+    :param share_features_extractor: whether the features extractor is the actor's (then not trained by the critic)
+    """
+
+    features_extractor: BaseFeaturesExtractor
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        net_arch: list[int],
+        features_extractor: BaseFeaturesExtractor,
+        features_dim: int,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        normalize_images: bool = True,
+        n_critics: int = 5,
+        n_quantiles: int = 32,
+        prior_scale: float = 0.0,
+        share_features_extractor: bool = False,
+    ):
+        super().__init__(
+            observation_space, action_space, features_extractor=features_extractor, normalize_images=normalize_images
+        )
+        action_dim = get_action_dim(self.action_space)
+        self.share_features_extractor = share_features_extractor
+        self.n_critics = n_critics
+        self.n_quantiles = n_quantiles
+        self.prior_scale = prior_scale
+        self.quantile_net = create_ensemble_mlp(n_critics, features_dim + action_dim, n_quantiles, net_arch, activation_fn)
+        self.prior_net = None
+        if prior_scale > 0:
+            prior_input = flat_observation_dim(observation_space) + action_dim
+            self.prior_net = create_ensemble_mlp(n_critics, prior_input, n_quantiles, net_arch, activation_fn, trainable=False)
+
+    def _flat_observation(self, obs: PyTorchObs) -> th.Tensor:
+        preprocessed = preprocess_obs(obs, self.observation_space, normalize_images=self.normalize_images)
+        if isinstance(preprocessed, dict):
+            return th.cat([preprocessed[key].flatten(start_dim=1) for key in self.observation_space.spaces], dim=1)
+        return preprocessed.flatten(start_dim=1)
+
+    def forward(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
+        """
+        :param obs: a batch of observations
+        :param actions: a batch of (scaled) actions, shape (B, action_dim)
+        :return: quantiles, shape (B, n_critics, n_quantiles)
+        """
+        # Learn the features extractor using the policy loss only when it is shared (as SB3's ContinuousCritic)
+        with th.set_grad_enabled(not self.share_features_extractor):
+            features = self.extract_features(obs, self.features_extractor)
+        inputs = th.cat([features, actions], dim=1)
+        quantiles = self.quantile_net(inputs.unsqueeze(0).expand(self.n_critics, -1, -1))
+        if self.prior_net is not None:
+            prior_inputs = th.cat([self._flat_observation(obs), actions], dim=1)
+            prior = self.prior_net(prior_inputs.unsqueeze(0).expand(self.n_critics, -1, -1))
+            quantiles = (quantiles + self.prior_scale * prior) / (1.0 + self.prior_scale)  # E16
+        return quantiles.transpose(0, 1)
+
+
+class QuantileEnsemblePolicy(SACPolicy):
+    """
+    SAC policy (squashed Gaussian actor) with a :class:`QuantileEnsembleCritic`.
+
+    Takes every :class:`~stable_baselines3.sac.policies.SACPolicy` parameter, plus:
+
+    :param n_critics: ensemble size ``N``
+    :param n_quantiles: quantiles per member ``N_q``
+    :param prior_scale: prior factor ``rho >= 0`` (E16)
+    """
+
+    critic: QuantileEnsembleCritic  # type: ignore[assignment]
+    critic_target: QuantileEnsembleCritic  # type: ignore[assignment]
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        net_arch: list[int] | dict[str, list[int]] | None = None,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        use_sde: bool = False,
+        log_std_init: float = -3,
+        use_expln: bool = False,
+        clip_mean: float = 2.0,
+        features_extractor_class: type[BaseFeaturesExtractor] = FlattenExtractor,
+        features_extractor_kwargs: dict[str, Any] | None = None,
+        normalize_images: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        n_critics: int = 2,
+        n_quantiles: int = 32,
+        prior_scale: float = 0.0,
+        share_features_extractor: bool = False,
+    ):
+        # read by make_critic(), which SACPolicy.__init__ calls through _build()
+        self.n_quantiles = n_quantiles
+        self.prior_scale = prior_scale
+        super().__init__(
+            observation_space,
+            action_space,
+            lr_schedule,
+            net_arch=net_arch,
+            activation_fn=activation_fn,
+            use_sde=use_sde,
+            log_std_init=log_std_init,
+            use_expln=use_expln,
+            clip_mean=clip_mean,
+            features_extractor_class=features_extractor_class,
+            features_extractor_kwargs=features_extractor_kwargs,
+            normalize_images=normalize_images,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+            n_critics=n_critics,
+            share_features_extractor=share_features_extractor,
+        )
+
+    def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> QuantileEnsembleCritic:  # type: ignore[override]
+        critic_kwargs = self._update_features_extractor(self.critic_kwargs, features_extractor)
+        return QuantileEnsembleCritic(**critic_kwargs, n_quantiles=self.n_quantiles, prior_scale=self.prior_scale).to(
+            self.device
+        )
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            n_quantiles=self.n_quantiles,
+            prior_scale=self.prior_scale,
+            share_features_extractor=self.share_features_extractor,
+        )
+        return data
+
+
+class MultiInputQuantileEnsemblePolicy(QuantileEnsemblePolicy):
+    """:class:`QuantileEnsemblePolicy` for Dict observation spaces (SB3's ``CombinedExtractor`` by default)."""
+
+    def __init__(
+        self,
+        observation_space: spaces.Dict,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        features_extractor_class: type[BaseFeaturesExtractor] = CombinedExtractor,
+        **kwargs: Any,
+    ):
+        super().__init__(
+            observation_space, action_space, lr_schedule, features_extractor_class=features_extractor_class, **kwargs
+        )
+
+
+class AttentionQuantileEnsemblePolicy(QuantileEnsemblePolicy):
+    """
+    :class:`QuantileEnsemblePolicy` with the 2-hop attention features extractor of the paper (IV-C, Fig. 3) for
+    the flat intersection observation (:class:`~sb3_usdc.common.attention.IntersectionAttentionExtractor`).
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Box,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        features_extractor_class: type[BaseFeaturesExtractor] = IntersectionAttentionExtractor,
+        **kwargs: Any,
+    ):
+        super().__init__(
+            observation_space, action_space, lr_schedule, features_extractor_class=features_extractor_class, **kwargs
+        )

@@ -1,0 +1,12 @@
+"""Policies of DSAC: the SAC actor with a (twin, by default) quantile critic and no priors."""
+
+from sb3_usdc.common.policies import (
+    AttentionQuantileEnsemblePolicy,
+    MultiInputQuantileEnsemblePolicy,
+    QuantileEnsemblePolicy,
+)
+
+DSACPolicy = QuantileEnsemblePolicy
+MlpPolicy = QuantileEnsemblePolicy
+MultiInputPolicy = MultiInputQuantileEnsemblePolicy
+AttentionPolicy = AttentionQuantileEnsemblePolicy

@@ -1,0 +1,12 @@
+"""Policies of USDC: the SAC actor with an ensemble of quantile critics with fixed priors (E16)."""
+
+from sb3_usdc.common.policies import (
+    AttentionQuantileEnsemblePolicy,
+    MultiInputQuantileEnsemblePolicy,
+    QuantileEnsemblePolicy,
+)
+
+USDCPolicy = QuantileEnsemblePolicy
+MlpPolicy = QuantileEnsemblePolicy
+MultiInputPolicy = MultiInputQuantileEnsemblePolicy
+AttentionPolicy = AttentionQuantileEnsemblePolicy

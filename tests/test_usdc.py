@@ -1,0 +1,241 @@
+"""USDC / DSAC algorithms: construction checks, critic ensemble with fixed priors, bootstrap masks, learning smoke
+tests, uncertainty, save/load."""
+
+import subprocess
+import sys
+import textwrap
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sb3_usdc import DSAC, USDC
+from sb3_usdc.common.buffers import BootstrapReplayBuffer, DictBootstrapReplayBuffer
+
+SMALL = dict(learning_starts=20, batch_size=16, buffer_size=500, policy_kwargs=dict(net_arch=[16, 16]), seed=0)
+
+
+def small_usdc(env="Pendulum-v1", **kwargs):
+    return USDC("MlpPolicy", env, n_critics=3, n_quantiles=8, **{**SMALL, **kwargs})
+
+
+class DictObsEnv(gym.Env):
+    """Dict observations, 1-D Box action; reward for matching the goal."""
+
+    observation_space = spaces.Dict(
+        {"state": spaces.Box(-1, 1, (3,), np.float32), "goal": spaces.Box(-1, 1, (2,), np.float32)}
+    )
+    action_space = spaces.Box(-1, 1, (2,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        self.t += 1
+        return self.observation_space.sample(), -float(np.square(action).sum()), False, self.t >= 10, {}
+
+
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [
+        (dict(cvar_beta=0.0), "cvar_beta"),
+        (dict(cvar_beta=1.2), "cvar_beta"),
+        (dict(prior_scale=-1.0), "prior_scale"),
+        (dict(bootstrap_prob=0.0), "bootstrap_prob"),
+        (dict(bootstrap_prob=1.5), "bootstrap_prob"),
+        (dict(huber_kappa=0.0), "huber_kappa"),
+        (dict(n_critics=0), "n_critics"),
+        (dict(n_quantiles=0), "n_quantiles"),
+        (dict(uncertainty_buffer_size=0), "uncertainty_buffer_size"),
+        (dict(target_mode="max"), "target_mode"),
+        (dict(policy_kwargs=dict(n_critics=7)), "n_critics"),
+    ],
+)
+def test_bad_hyperparameters_raise(kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        USDC("MlpPolicy", "Pendulum-v1", **kwargs)
+
+
+def test_wrong_replay_buffer_and_action_space_raise():
+    from stable_baselines3.common.buffers import ReplayBuffer
+
+    with pytest.raises(ValueError, match="bootstrap masks"):
+        USDC("MlpPolicy", "Pendulum-v1", replay_buffer_class=ReplayBuffer)
+    with pytest.raises(AssertionError, match="only supports"):
+        USDC("MlpPolicy", "CartPole-v1")
+
+
+def test_priors_fixed_shared_with_target_and_members_differ():
+    model = small_usdc()
+    critic, target = model.critic, model.critic_target
+    assert critic.prior_net is not None
+    prior_state = {k: v.clone() for k, v in critic.prior_net.state_dict().items()}
+    assert all(not p.requires_grad for p in critic.prior_net.state_dict().values())
+    assert not any("prior_net" in name for name, _ in critic.named_parameters())
+    for key, value in prior_state.items():
+        assert th.equal(value, target.prior_net.state_dict()[key])
+    # members are independently initialised: trainable and prior weights differ between members
+    first = critic.quantile_net[0].weight
+    assert not th.allclose(first[0], first[1])
+    assert not th.allclose(critic.prior_net[0].weight[0], critic.prior_net[0].weight[1])
+    obs = th.as_tensor(model.env.observation_space.sample()[None])
+    out = critic(obs, th.zeros(1, 1))
+    assert out.shape == (1, 3, 8)
+    assert not th.allclose(out[0, 0], out[0, 1])
+
+    model.learn(80)
+    for key, value in prior_state.items():
+        assert th.equal(value, critic.prior_net.state_dict()[key])
+        assert th.equal(value, target.prior_net.state_dict()[key])
+
+
+def test_training_changes_trainable_weights_only():
+    model = small_usdc()
+    before = model.critic.quantile_net[0].weight.detach().clone()
+    model.learn(60)
+    assert not th.allclose(before, model.critic.quantile_net[0].weight.detach())
+
+
+def test_prior_scale_zero_has_no_prior():
+    model = small_usdc(prior_scale=0.0)
+    assert model.critic.prior_net is None
+
+
+def test_masks_drawn_per_transition_and_aligned_with_samples():
+    space = spaces.Box(-1, 1, (1,), np.float32)
+    buffer = BootstrapReplayBuffer(200, space, space, device="cpu", n_envs=2, n_critics=4, bootstrap_prob=0.5)
+    for i in range(100):
+        obs = np.full((2, 1), i, dtype=np.float32)
+        buffer.add(obs, obs, np.zeros((2, 1)), np.array([i, -i], dtype=np.float32), np.zeros(2), [{}, {}])
+    assert 0.35 < buffer.masks.mean() < 0.65
+    samples = buffer.sample(64)
+    # recover (position, env) of each sample from its reward and check its mask is the one stored there
+    rewards = samples.rewards.numpy().ravel()
+    positions, envs = np.abs(rewards).astype(int), (rewards < 0).astype(int)
+    zero = positions == 0
+    assert np.array_equal(samples.masks.numpy()[~zero], buffer.masks[positions[~zero], envs[~zero]])
+
+
+def test_dict_buffer_and_memory_optimised_buffer():
+    model = USDC("MultiInputPolicy", DictObsEnv(), n_critics=2, n_quantiles=4, **SMALL)
+    assert isinstance(model.replay_buffer, DictBootstrapReplayBuffer)
+    model.learn(60)
+    assert model.replay_buffer.sample(8).masks.shape == (8, 2)
+    model = small_usdc(optimize_memory_usage=True, replay_buffer_kwargs=dict(handle_timeout_termination=False))
+    model.learn(60)
+    assert model.replay_buffer.sample(8).masks.shape == (8, 3)
+
+
+@pytest.mark.parametrize("n_envs", [1, 2])
+def test_learn_smoke_and_logging(n_envs):
+    env = make_vec_env("Pendulum-v1", n_envs=n_envs, seed=0)
+    model = small_usdc(env)
+    model.learn(60)
+    logged = model.logger.name_to_value
+    for key in (
+        "train/critic_loss",
+        "train/actor_loss",
+        "train/ent_coef",
+        "train/sigma_eu",
+        "train/sigma_au",
+        "train/sigma_ju",
+    ):
+        assert key in logged and np.isfinite(logged[key]), key
+    assert len(model.uncertainty_tracker.ju) == 60 // n_envs * n_envs
+
+
+def test_target_modes_differ():
+    next_quantiles = th.tensor([[[0.0, 1.0], [2.0, 5.0]]])
+    usdc = small_usdc()
+    assert th.equal(usdc._reduce_target_quantiles(next_quantiles), th.tensor([[[1.0, 3.0]]]))
+    usdc.target_mode = "member"
+    assert th.equal(usdc._reduce_target_quantiles(next_quantiles), next_quantiles)
+    dsac = DSAC("MlpPolicy", "Pendulum-v1", **SMALL)
+    assert th.equal(dsac._reduce_target_quantiles(next_quantiles), th.tensor([[[0.0, 1.0]]]))
+    # DSAC actor: min over critics of the mean; USDC: mean over members of CVaR
+    assert dsac._actor_value(next_quantiles).item() == pytest.approx(0.5)
+    usdc.cvar_beta = 0.5
+    assert usdc._actor_value(next_quantiles).item() == pytest.approx(1.0)
+
+
+def test_dsac_is_twin_without_priors_or_masks():
+    model = DSAC("MlpPolicy", "Pendulum-v1", **SMALL)
+    assert model.critic.n_critics == 2 and model.critic.prior_net is None
+    assert not hasattr(model.replay_buffer, "masks")
+    model.learn(60)
+    assert np.isfinite(model.logger.name_to_value["train/critic_loss"])
+
+
+def test_predict_uncertainty_shapes_and_running_percentile():
+    model = small_usdc()
+    model.learn(50)
+    obs = np.stack([model.observation_space.sample() for _ in range(4)])
+    estimate = model.predict_uncertainty(obs)
+    assert estimate.cvar.shape == (4, 3)
+    for name in ("sigma_eu", "sigma_au", "sigma_ju", "ju_percentile"):
+        value = getattr(estimate, name)
+        assert value.shape == (4,) and np.all(np.isfinite(value))
+    assert np.all((estimate.ju_percentile >= 0) & (estimate.ju_percentile <= 1))
+    assert np.allclose(estimate.sigma_eu, estimate.cvar.std(axis=1))
+    # an estimator copy is independent and picklable
+    import pickle
+
+    copy = pickle.loads(pickle.dumps(model.uncertainty_estimator(copy=True)))
+    again = copy.evaluate(obs[0], np.zeros((2, 1)))
+    assert again.cvar.shape == (2, 3)
+    assert np.allclose(again.cvar[0], model.predict_uncertainty(obs[:1], np.zeros((1, 1))).cvar[0], atol=1e-5)
+
+
+def test_executed_action_replaces_policy_action():
+    model = small_usdc()
+    executed = model._executed_buffer_actions(
+        np.array([[0.5], [0.2]]), [{"safety": {"executed_action": np.array([-1.0])}}, {}]
+    )
+    # Pendulum's action space is [-2, 2]: env action -1 is -0.5 scaled
+    assert np.allclose(executed, [[-0.5], [0.2]])
+
+
+def test_save_load_roundtrip_in_fresh_process(tmp_path):
+    model = small_usdc(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    model.learn(60)
+    path = tmp_path / "usdc.zip"
+    model.save(path)
+    obs = np.stack([model.observation_space.sample() for _ in range(5)])
+    np.save(tmp_path / "obs.npy", obs)
+    actions, _ = model.predict(obs, deterministic=True)
+    quantiles = model.critic(th.as_tensor(obs), th.as_tensor(actions / 2.0)).detach().numpy()
+    script = textwrap.dedent(
+        f"""
+        import numpy as np, torch as th
+        from sb3_usdc import USDC
+        model = USDC.load({str(path)!r})
+        obs = np.load({str(tmp_path / "obs.npy")!r})
+        actions, _ = model.predict(obs, deterministic=True)
+        q = model.critic(th.as_tensor(obs), th.as_tensor(actions / 2.0)).detach().numpy()
+        np.savez({str(tmp_path / "out.npz")!r}, actions=actions, q=q, ju=model.uncertainty_tracker.ju.filled,
+                 n=model.critic.n_critics, prior=model.critic.prior_net[0].weight.numpy())
+        """
+    )
+    subprocess.run([sys.executable, "-c", script], check=True, timeout=120)
+    out = np.load(tmp_path / "out.npz")
+    assert np.array_equal(out["actions"], actions)
+    assert np.allclose(out["q"], quantiles, atol=1e-6)
+    assert int(out["n"]) == 3
+    assert np.array_equal(out["prior"], model.critic.prior_net[0].weight.numpy())
+    assert np.array_equal(out["ju"], model.uncertainty_tracker.ju.filled)
+
+
+def test_replay_buffer_save_load_keeps_masks(tmp_path):
+    model = small_usdc()
+    model.learn(40)
+    model.save_replay_buffer(tmp_path / "buffer.pkl")
+    masks = model.replay_buffer.masks.copy()
+    other = small_usdc()
+    other.load_replay_buffer(tmp_path / "buffer.pkl")
+    assert np.array_equal(other.replay_buffer.masks, masks)
