@@ -54,7 +54,8 @@ class _BootstrapMasksMixin:
             raise ValueError(f"bootstrap_prob must be in (0, 1], got {bootstrap_prob}")
         self.n_critics = n_critics
         self.bootstrap_prob = bootstrap_prob
-        self.masks = np.ones((self.buffer_size, self.n_envs, n_critics), dtype=np.float32)
+        # zeros, not ones: untouched pages of a large buffer are never committed (rl-zoo3 enjoy loads the full size)
+        self.masks = np.zeros((self.buffer_size, self.n_envs, n_critics), dtype=np.float32)
 
     def add(self, *args: Any, **kwargs: Any) -> None:
         # a fresh mask for the slot the parent's add() is about to fill

@@ -1,0 +1,114 @@
+"""rl-zoo3 integration: the real commands, in subprocesses (train, enjoy, optimize, python -m sb3_usdc.train)."""
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = """
+Pendulum-v1:
+  n_timesteps: 300
+  policy: 'MlpPolicy'
+  learning_starts: 100
+  batch_size: 32
+  buffer_size: 100000
+  n_critics: 3
+  n_quantiles: 8
+  policy_kwargs: "dict(net_arch=[16, 16])"
+"""
+
+
+def run(args, cwd, timeout=240):
+    # the repository's sources, whatever copy of sb3_usdc is installed
+    env = {**os.environ, "CUDA_VISIBLE_DEVICES": "", "PYTHONPATH": str(ROOT)}
+    result = subprocess.run([sys.executable, *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    return result.stdout + result.stderr
+
+
+@pytest.fixture(scope="module")
+def conf(tmp_path_factory):
+    path = tmp_path_factory.mktemp("conf") / "tiny.yml"
+    path.write_text(TINY)
+    return path
+
+
+def hook_installed() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("sb3_usdc_zoo_hook") is not None and any(
+        (Path(p) / "sb3_usdc_zoo.pth").exists() for p in sys.path
+    )
+
+
+@pytest.mark.skipif(not hook_installed(), reason="sb3_usdc_zoo.pth is installed by a regular (non-editable) pip install")
+@pytest.mark.parametrize("algo", ["usdc", "dsac"])
+def test_rl_zoo3_train_and_enjoy_unmodified(algo, conf, tmp_path):
+    logs = tmp_path / "logs"
+    run(
+        [
+            "-m",
+            "rl_zoo3.train",
+            "--algo",
+            algo,
+            "--env",
+            "Pendulum-v1",
+            "--conf-file",
+            str(conf),
+            "-f",
+            str(logs),
+            "--seed",
+            "0",
+        ],
+        tmp_path,
+    )
+    assert (logs / algo / "Pendulum-v1_1" / "Pendulum-v1.zip").exists()
+    out = run(
+        [
+            "-m",
+            "rl_zoo3.enjoy",
+            "--algo",
+            algo,
+            "--env",
+            "Pendulum-v1",
+            "-f",
+            str(logs),
+            "--exp-id",
+            "1",
+            "-n",
+            "20",
+            "--no-render",
+        ],
+        tmp_path,
+    )
+    assert "Error" not in out
+
+
+def test_sb3_usdc_train_entry_and_optimize(conf, tmp_path):
+    logs = tmp_path / "logs"
+    args = ["-m", "sb3_usdc.train", "--algo", "usdc", "--env", "Pendulum-v1", "--conf-file", str(conf), "-f", str(logs)]
+    run([*args, "--seed", "0"], tmp_path)
+    assert (logs / "usdc" / "Pendulum-v1_1" / "Pendulum-v1.zip").exists()
+    optimize = "-optimize --n-trials 2 --n-jobs 1 --sampler random --pruner none --n-evaluations 1 --eval-episodes 1 -n 120"
+    out = run([*args, *optimize.split()], tmp_path, timeout=600)
+    assert re.search(r"Number of finished trials:\s+2", out), out[-2000:]
+
+
+def test_enjoy_load_does_not_commit_the_replay_buffer(tmp_path):
+    # rl-zoo3's enjoy reloads USDC with the saved buffer_size (its off-policy shortcut is a hard-coded list)
+    script = f"""
+import resource, gymnasium as gym
+from sb3_usdc import USDC
+USDC("MlpPolicy", "Pendulum-v1", buffer_size=2_000_000, n_critics=5).save({str(tmp_path / "m.zip")!r})
+before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+model = USDC.load({str(tmp_path / "m.zip")!r})
+assert model.replay_buffer.buffer_size == 2_000_000
+print((resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) // 1024)
+"""
+    out = run(["-c", script], tmp_path)
+    # 2M transitions of Pendulum with 5 masks each would be > 100 MB if the pages were touched
+    assert int(out.strip().splitlines()[-1]) < 60
