@@ -1,4 +1,29 @@
-# rl-zoo3 hyper-parameters for USDC: python -m rl_zoo3.train --algo usdc --env ENV --conf-file hyperparams/usdc.yml
+# USDC with the safety filter (paper: USDC).
+# python -m rl_zoo3.train --algo usdc --env sb3_usdc/Intersection-v0 --conf-file hyperparams/usdc.yml --seed 0
+sb3_usdc/Intersection-v0:
+  # 5 Hz policy, random tasks: the environment's defaults
+  policy: 'AttentionPolicy'
+  n_timesteps: !!float 3e5
+  learning_rate: !!float 3e-4
+  buffer_size: 300000
+  learning_starts: 5000
+  batch_size: 256
+  gamma: 0.99
+  tau: 0.005
+  train_freq: 1
+  gradient_steps: 1
+  n_critics: 5
+  n_quantiles: 32
+  cvar_beta: 0.25
+  prior_scale: 1.0
+  bootstrap_prob: 0.8
+  # the HOCBF safety filter in USDC mode (E24-E31), wired to the model by the callback
+  env_wrapper:
+    - sb3_usdc.safety.HOCBFSafetyFilter:
+        mode: usdc
+  callback:
+    - sb3_usdc.safety.SafetyFilterCallback
+
 Pendulum-v1:
   n_timesteps: 20000
   policy: 'MlpPolicy'

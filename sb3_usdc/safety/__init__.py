@@ -1,0 +1,22 @@
+"""Uncertainty-embedded HOCBF safety filter (paper section III-B): TTCBF rows, QP back-ends, wrapper, callback."""
+
+from sb3_usdc.safety.callbacks import SafetyFilterCallback, attach_model, find_safety_filter
+from sb3_usdc.safety.filter import FilterResult, SafetyFilter, critic_vote, uncertainty_margin
+from sb3_usdc.safety.qp import ClarabelSoftQP, CvxpyQP, ExactQP
+from sb3_usdc.safety.scene import Scene
+from sb3_usdc.safety.wrapper import HOCBFSafetyFilter
+
+__all__ = [
+    "ClarabelSoftQP",
+    "CvxpyQP",
+    "ExactQP",
+    "FilterResult",
+    "HOCBFSafetyFilter",
+    "SafetyFilter",
+    "SafetyFilterCallback",
+    "Scene",
+    "attach_model",
+    "critic_vote",
+    "find_safety_filter",
+    "uncertainty_margin",
+]

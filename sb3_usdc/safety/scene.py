@@ -60,7 +60,7 @@ class Scene:
     def __post_init__(self) -> None:
         def as_array(name: str, shape: tuple[int | None, ...]) -> None:
             value = np.asarray(getattr(self, name), dtype=np.float64)
-            if value.ndim != len(shape) or any(s is not None and s != v for s, v in zip(shape, value.shape)):
+            if value.ndim != len(shape) or any(s is not None and s != v for s, v in zip(shape, value.shape, strict=True)):
                 raise ValueError(f"Scene.{name} must have shape {shape} (None = any), got {value.shape}")
             object.__setattr__(self, name, value)
 

@@ -1,0 +1,592 @@
+"""Unsignalized four-lane intersection of the paper (section IV-A/B) on highway-env.
+
+See ``docs/environment.md`` for the full description: road, traffic, ego dynamics, observation (with its
+normalisation), reward (with every choice the paper leaves open), timing, episode end and the fast code paths.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+from gymnasium import spaces
+from highway_env import utils
+from highway_env.envs.common.abstract import AbstractEnv
+from highway_env.road.road import RoadNetwork
+from highway_env.vehicle.graphics import VehicleGraphics
+from highway_env.vehicle.kinematics import Vehicle
+
+from sb3_usdc.envs.layout import ObservationLayout
+from sb3_usdc.envs.road import (
+    ARM_LENGTH,
+    BOX_HALF_SIZE,
+    LANE_WIDTH,
+    TURNS,
+    DrivableArea,
+    FastIntersectionRoad,
+    FastRoadNetwork,
+    IntersectionRoad,
+    exit_arm,
+    make_network,
+    rotation,
+    route_for,
+)
+from sb3_usdc.envs.vehicles import (
+    DynamicBicycleVehicle,
+    FastIntersectionIDMVehicle,
+    IntersectionIDMVehicle,
+    KinematicBicycleVehicle,
+)
+from sb3_usdc.safety.scene import Scene
+
+TASK_CHOICES = (*TURNS, "random")
+EGO_DYNAMICS = {"kinematic": KinematicBicycleVehicle, "dynamic": DynamicBicycleVehicle}
+
+# Observation normalisation scales (docs/environment.md, "Observation")
+POSITION_SCALE = 100.0  # ego x, y (m)
+RELATIVE_SCALE = 50.0  # vehicle and waypoint dx, dy (m)
+SPEED_SCALE = 10.0  # all velocities (m/s)
+YAW_RATE_SCALE = 2.0  # ego yaw rate (rad/s)
+D_VEH_SCALE = 20.0  # d_veh is capped at this distance (m)
+D_ROAD_SCALE = 10.0  # d_road is capped at this distance (m)
+OBS_BOUND = 2.0  # every feature is clipped to [-OBS_BOUND, OBS_BOUND]
+
+# Reward E33 weights of the paper, on the error [x, y, v_x, v_y, phi, omega] and on the normalised action
+Q_WEIGHTS = np.array([400.0, 400.0, 30.0, 30.0, 2.0, 0.5])
+R_U_WEIGHTS = np.array([0.05, 0.02])
+R_DELTA_WEIGHTS = np.array([0.2, 0.3])
+
+# Three equal circles covering the 5 m x 2 m rectangle: centres at -L/3, 0, +L/3 from its centre
+CIRCLE_OFFSETS = np.array([-1.0, 0.0, 1.0]) * Vehicle.LENGTH / 3
+CIRCLE_RADIUS = float(np.hypot(Vehicle.LENGTH / 6, Vehicle.WIDTH / 2))
+
+EGO_ARM = 0
+POLYLINE_STEP = 0.5  # sampling of the reference lines (m)
+
+
+class ReferenceLine:
+    """
+    A reference line (lane centres along one route), sampled as a polyline, with projection and look-ahead queries.
+
+    :param network: the road network
+    :param route: lane indices of the route
+    :param goal: arc length of the arrival point along the line (m)
+    """
+
+    def __init__(self, network: RoadNetwork, route: list[tuple[str, str, int]], goal: float) -> None:
+        points = []
+        for k, index in enumerate(route):
+            lane = network.get_lane(index)
+            s = np.arange(0.0 if k == 0 else POLYLINE_STEP, lane.length, POLYLINE_STEP)
+            s = np.append(s, lane.length)
+            points.extend(lane.position(si, 0.0) for si in s)
+        self.points = np.array(points)
+        segments = np.diff(self.points, axis=0)
+        self.segment_lengths = np.linalg.norm(segments, axis=1)
+        self.segment_headings = np.arctan2(segments[:, 1], segments[:, 0])
+        self.arc = np.concatenate(([0.0], np.cumsum(self.segment_lengths)))
+        self.goal = goal
+
+    def project(self, position: np.ndarray) -> tuple[np.ndarray, float, float]:
+        """
+        Closest point of the polyline to ``position``.
+
+        :return: the point, its arc length (m) and the heading of its segment (rad)
+        """
+        nearest = int(np.argmin(np.sum((self.points - position) ** 2, axis=1)))
+        best = None
+        for k in (nearest - 1, nearest):
+            if 0 <= k < len(self.segment_lengths):
+                segment = self.points[k + 1] - self.points[k]
+                t = np.clip(np.dot(position - self.points[k], segment) / self.segment_lengths[k] ** 2, 0.0, 1.0)
+                point = self.points[k] + t * segment
+                distance = np.linalg.norm(position - point)
+                if best is None or distance < best[0]:
+                    best = (distance, point, self.arc[k] + t * self.segment_lengths[k], self.segment_headings[k])
+        return best[1], best[2], best[3]
+
+    def points_at(self, arc: np.ndarray) -> np.ndarray:
+        """Points at the given arc lengths (clamped to the line), shape (len(arc), 2)."""
+        arc = np.clip(arc, 0.0, self.arc[-1])
+        return np.stack([np.interp(arc, self.arc, self.points[:, 0]), np.interp(arc, self.arc, self.points[:, 1])], axis=1)
+
+
+class UnsignalizedIntersectionEnv(AbstractEnv):
+    """
+    Bidirectional four-lane unsignalized intersection with an E23 kinematic-bicycle ego (paper section IV).
+
+    Configure through ``gym.make("sb3_usdc/Intersection-v0", config={...})``; see :meth:`default_config` and
+    ``docs/environment.md``. The observation layout is :attr:`observation_layout`; :meth:`scene` gives the safety
+    filter's view of the current step.
+    """
+
+    observation_layout: ObservationLayout
+
+    @classmethod
+    def default_config(cls) -> dict:
+        """Default configuration (see ``docs/environment.md`` for every key)."""
+        config = super().default_config()
+        for key in ("observation", "action"):  # fixed spaces (define_spaces), not highway-env's factories
+            config.pop(key)
+        config.update(
+            {
+                "task": "random",
+                "simulation_frequency": 10,  # [Hz]
+                "policy_frequency": 5,  # [Hz]
+                "duration": 20.0,  # [s]
+                "initial_vehicle_count": 10,
+                "spawn_probability": 0.1,  # per policy step at 5 Hz, rescaled for other policy frequencies
+                "vehicle_speed_range": [6.0, 10.0],  # [m/s]
+                "other_vehicles_type": "sb3_usdc.envs.vehicles.IntersectionIDMVehicle",
+                "yield_horizon": 2.0,  # [s]
+                "ego_dynamics": "kinematic",  # E23, or "dynamic" for highway-env's BicycleVehicle
+                "ego_speed_range": [5.0, 9.0],  # [m/s]
+                "ego_longitudinal_range": [60.0, 80.0],  # [m] along the 100 m incoming lane
+                "acceleration_range": [-5.0, 3.0],  # [m/s^2]
+                "steering_range": [-np.pi / 4, np.pi / 4],  # [rad]
+                "n_vehicles": 10,
+                "n_waypoints": 10,
+                "waypoint_spacing": 3.0,  # [m]
+                "perception_distance": 100.0,  # [m]
+                "reference_speed": 8.0,  # [m/s]
+                "arrival_distance": 20.0,  # [m] into the exit arm
+                "boundary_radius": 10.0,  # [m]
+                "collision_reward": -50.0,
+                "arrived_reward": 50.0,
+                "reward_position_scale": 20.0,  # [m]
+                "reward_speed_scale": 10.0,  # [m/s]
+                "fast_paths": True,
+                "screen_width": 600,
+                "screen_height": 600,
+                "centering_position": [0.5, 0.5],
+                "scaling": 3.0,
+            }
+        )
+        return config
+
+    def define_spaces(self) -> None:
+        """Flat normalised observation (layout.py) and the normalised action ``[a_lon, delta_f]`` in ``[-1, 1]^2``."""
+        layout = ObservationLayout(self.config["n_vehicles"], self.config["n_waypoints"])
+        if getattr(self, "observation_layout", None) != layout:  # keep the spaces (and their seeds) across resets
+            self.observation_layout = layout
+            self.observation_space = spaces.Box(-OBS_BOUND, OBS_BOUND, shape=(layout.size,), dtype=np.float32)
+        if self.action_space is None:
+            self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+
+    # ------------------------------------------------------------------ configuration
+
+    def _check_config(self) -> None:
+        config = self.config
+        if config["task"] not in TASK_CHOICES:
+            raise ValueError(f"unknown task {config['task']!r}, valid tasks are {', '.join(map(repr, TASK_CHOICES))}")
+        if config["ego_dynamics"] not in EGO_DYNAMICS:
+            valid = ", ".join(map(repr, EGO_DYNAMICS))
+            raise ValueError(f"unknown ego_dynamics {config['ego_dynamics']!r}, valid ones are {valid}")
+        sim, pol = config["simulation_frequency"], config["policy_frequency"]
+        if not (isinstance(sim, int | np.integer) and isinstance(pol, int | np.integer)) or sim <= 0 or pol <= 0:
+            raise ValueError(f"simulation_frequency and policy_frequency must be positive integers, got {sim!r} and {pol!r}")
+        if sim % pol:
+            raise ValueError(
+                f"policy_frequency {pol} Hz must divide simulation_frequency {sim} Hz: otherwise highway-env runs "
+                f"{sim // pol} frame(s) of 1/{sim} s per step while the clock advances 1/{pol} s"
+            )
+        ranges = ("vehicle_speed_range", "ego_speed_range", "ego_longitudinal_range", "acceleration_range", "steering_range")
+        for key in ranges:
+            low, high = config[key]
+            if not low <= high:
+                raise ValueError(f"{key} must be [low, high] with low <= high, got {config[key]!r}")
+        if not config["acceleration_range"][0] < config["acceleration_range"][1]:
+            raise ValueError(f"acceleration_range must not be empty, got {config['acceleration_range']!r}")
+        if not config["steering_range"][0] < config["steering_range"][1]:
+            raise ValueError(f"steering_range must not be empty, got {config['steering_range']!r}")
+        if not 0.0 <= config["spawn_probability"] <= 1.0:
+            raise ValueError(f"spawn_probability must be in [0, 1], got {config['spawn_probability']!r}")
+        if config["initial_vehicle_count"] < 0 or config["duration"] <= 0:
+            raise ValueError("initial_vehicle_count must be >= 0 and duration > 0")
+        utils.class_from_path(config["other_vehicles_type"])
+
+    @property
+    def action_low(self) -> np.ndarray:
+        """Physical lower bounds ``[a_lon (m/s^2), delta_f (rad)]`` of the action."""
+        return np.array([self.config["acceleration_range"][0], self.config["steering_range"][0]], dtype=np.float64)
+
+    @property
+    def action_high(self) -> np.ndarray:
+        """Physical upper bounds ``[a_lon (m/s^2), delta_f (rad)]`` of the action."""
+        return np.array([self.config["acceleration_range"][1], self.config["steering_range"][1]], dtype=np.float64)
+
+    @property
+    def dt(self) -> float:
+        """Duration of one control step (s)."""
+        return 1.0 / self.config["policy_frequency"]
+
+    # ------------------------------------------------------------------ reset
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        """
+        Build a new episode; ``reset(seed=s)`` reproduces it exactly.
+
+        :param seed: seed of the environment's random generator
+        :param options: ``{"config": {...}}`` updates the configuration before the reset
+        """
+        super(AbstractEnv, self).reset(seed=seed, options=options)
+        if options and "config" in options:
+            self.configure(options["config"])
+        self._check_config()
+        self.update_metadata()
+        self.define_spaces()
+        self.time = self.steps = 0
+        self._step_count = 0
+        self._max_steps = round(self.config["duration"] * self.config["policy_frequency"])
+        self.done = False
+        self._reset()
+        obs = self._observe()
+        info = self._info(crashed=False, offroad=False, arrived=False, frozen=False, rewards=None)
+        if self.render_mode == "human":
+            self.render()
+        return obs, info
+
+    def _reset(self) -> None:
+        fast = self.config["fast_paths"]
+        network_class = FastRoadNetwork if fast else RoadNetwork
+        if type(getattr(self, "_network", None)) is not network_class:  # the lanes never change: build them once
+            self._network = make_network(network_class)
+            self.drivable_area = DrivableArea()
+        road_class = FastIntersectionRoad if fast else IntersectionRoad
+        self.road = road_class(
+            network=self._network,
+            np_random=self.np_random,
+            record_history=self.config["show_trajectories"],
+            neighbour_vehicles_connected_lanes=self.config["neighbour_vehicles_connected_lanes"],
+            yield_horizon=self.config["yield_horizon"],
+        )
+        rng = self.np_random
+        self.task = TURNS[rng.integers(3)] if self.config["task"] == "random" else self.config["task"]
+        lane_id = {"left": 0, "right": 1}.get(self.task, int(rng.integers(2)))
+        route = route_for(EGO_ARM, self.task, lane_id)
+        ego_lane = self.road.network.get_lane(route[0])
+        longitudinal = rng.uniform(*self.config["ego_longitudinal_range"])
+        ego = EGO_DYNAMICS[self.config["ego_dynamics"]](
+            self.road,
+            ego_lane.position(longitudinal, 0.0),
+            ego_lane.heading_at(longitudinal),
+            rng.uniform(*self.config["ego_speed_range"]),
+        )
+        ego.route = list(route)
+        ego.color = VehicleGraphics.EGO_COLOR
+        self.frame_heading = ego_lane.heading_at(0.0)  # observation frame F: x along the ego's approach direction
+        cos_h, sin_h = np.cos(self.frame_heading), np.sin(self.frame_heading)
+        self.frame_rotation = np.array([[cos_h, sin_h], [-sin_h, cos_h]])
+        # Reference lines: lane centres of every route that performs the task (both lanes when going straight)
+        lanes = (0, 1) if self.task == "straight" else (lane_id,)
+        self.reference_lines = []
+        for lane in lanes:
+            line_route = route_for(EGO_ARM, self.task, lane)
+            goal = sum(self.road.network.get_lane(index).length for index in line_route[:2]) + self.config["arrival_distance"]
+            self.reference_lines.append(ReferenceLine(self.road.network, line_route, goal))
+        self.exit_arm = exit_arm(EGO_ARM, self.task)
+
+        for _ in range(self.config["initial_vehicle_count"]):
+            for _attempt in range(20):
+                if self._spawn_vehicle((0.0, ARM_LENGTH - 10.0), avoid=ego) is not None:
+                    break
+        self.road.vehicles.append(ego)
+        self.controlled_vehicles = [ego]
+        self.previous_action = np.zeros(2)
+        self.road.enforce_road_rules()  # yielding decisions from the first frame on
+        self._measurements = self._measure()
+        self._initial_remaining = max(self._measurements["remaining"], 1.0)
+
+    def _spawn_vehicle(
+        self,
+        longitudinal_range: tuple[float, float],
+        avoid: Vehicle | None = None,
+        min_gap: float = 15.0,
+        ego_clearance: float = 20.0,
+    ) -> Vehicle | None:
+        """
+        Try to place one surrounding vehicle on a random route at a random speed.
+
+        :param longitudinal_range: range of the position along the incoming lane (m)
+        :param avoid: a vehicle not yet on the road to keep ``ego_clearance`` away from
+        :param min_gap: minimum distance to every vehicle on the road (m)
+        :param ego_clearance: minimum distance to ``avoid`` (m)
+        :return: the vehicle, or None when the spot was taken
+        """
+        rng = self.np_random
+        arm = int(rng.integers(4))
+        turn = TURNS[rng.integers(3)]
+        lane_id = {"left": 0, "right": 1}.get(turn, int(rng.integers(2)))
+        route = route_for(arm, turn, lane_id)
+        longitudinal = rng.uniform(*longitudinal_range)
+        speed = rng.uniform(*self.config["vehicle_speed_range"])
+        vehicle_type = utils.class_from_path(self.config["other_vehicles_type"])
+        if self.config["fast_paths"] and vehicle_type is IntersectionIDMVehicle:
+            vehicle_type = FastIntersectionIDMVehicle
+        vehicle = vehicle_type.make_on_lane(self.road, route[0], longitudinal=longitudinal, speed=speed)
+        if any(np.linalg.norm(v.position - vehicle.position) < min_gap for v in self.road.vehicles):
+            return None
+        if avoid is not None and np.linalg.norm(avoid.position - vehicle.position) < ego_clearance:
+            return None
+        vehicle.route = list(route)
+        vehicle.randomize_behavior()
+        self.road.vehicles.append(vehicle)
+        return vehicle
+
+    def _clear_vehicles(self) -> None:
+        """Remove surrounding vehicles near the end of their exit lane (as highway-env's intersection)."""
+
+        def is_leaving(vehicle: Vehicle) -> bool:
+            return (
+                "il" in vehicle.lane_index[0]
+                and "o" in vehicle.lane_index[1]
+                and vehicle.lane.local_coordinates(vehicle.position)[0] >= vehicle.lane.length - 4 * vehicle.LENGTH
+            )
+
+        self.road.vehicles = [
+            v for v in self.road.vehicles if v in self.controlled_vehicles or not (is_leaving(v) or v.route is None)
+        ]
+
+    # ------------------------------------------------------------------ step
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        """
+        Apply the normalised action ``[a_lon, delta_f]`` for one control step (``simulation / policy`` frames).
+
+        :param action: normalised action in ``[-1, 1]^2`` (clipped), mapped linearly to the physical ranges
+        """
+        if self.road is None or self.vehicle is None:
+            raise RuntimeError("call reset() before step()")
+        action = np.clip(np.asarray(action, dtype=np.float64).reshape(2), -1.0, 1.0)
+        physical = self.action_low + 0.5 * (action + 1.0) * (self.action_high - self.action_low)
+        self.vehicle.act({"acceleration": float(physical[0]), "steering": float(physical[1])})
+        frames = self.config["simulation_frequency"] // self.config["policy_frequency"]
+        for frame in range(frames):
+            self.road.act()
+            self.road.step(1.0 / self.config["simulation_frequency"])
+            self.steps += 1
+            if frame < frames - 1:
+                self._automatic_rendering()
+        self.enable_auto_render = False
+        self._step_count += 1
+        self.time = self._step_count / self.config["policy_frequency"]
+
+        self._clear_vehicles()
+        spawn_probability = 1.0 - (1.0 - self.config["spawn_probability"]) ** (5.0 / self.config["policy_frequency"])
+        if self.np_random.uniform() < spawn_probability:
+            self._spawn_vehicle((0.0, 10.0))
+
+        self._measurements = self._measure()
+        offroad = not self._measurements["on_road"]
+        crashed = bool(self.vehicle.crashed or offroad)
+        arrived = bool(not crashed and self._measurements["arrived"])
+        terminated = crashed or arrived
+        truncated = bool(not terminated and self._step_count >= self._max_steps)
+        rewards = self._rewards_terms(action, crashed, arrived)
+        self.previous_action = action
+        obs = self._observe()
+        info = self._info(crashed=crashed, offroad=offroad, arrived=arrived, frozen=truncated, rewards=rewards)
+        if self.render_mode == "human":
+            self.render()
+        return obs, float(sum(rewards.values())), terminated, truncated, info
+
+    def _info(self, crashed: bool, offroad: bool, arrived: bool, frozen: bool, rewards: dict | None) -> dict:
+        return {
+            "crashed": crashed,
+            "offroad": offroad,
+            "arrived": arrived,
+            "frozen": frozen,
+            "is_success": arrived,
+            "task": self.task,
+            "speed": float(self.vehicle.speed),
+            "rewards": rewards if rewards is not None else {},
+        }
+
+    # ------------------------------------------------------------------ geometry shared by obs, reward and scene
+
+    def _circles(self, vehicles: list[Vehicle]) -> tuple[np.ndarray, np.ndarray]:
+        """Three circle centres per vehicle and their velocities over ground, shapes (len, 3, 2)."""
+        if not vehicles:
+            return np.zeros((0, 3, 2)), np.zeros((0, 3, 2))
+        centres, velocities = [], []
+        for v in vehicles:
+            direction = v.direction
+            normal = np.array([-direction[1], direction[0]])
+            if isinstance(v, tuple(EGO_DYNAMICS.values())):
+                centre_velocity, yaw_rate = v.velocity, v.yaw_rate
+            else:  # highway-env's kinematic model: the centre moves along heading + slip angle beta
+                beta = np.arctan(0.5 * np.tan(v.action["steering"]))
+                centre_velocity = v.speed * np.array([np.cos(v.heading + beta), np.sin(v.heading + beta)])
+                yaw_rate = v.speed * np.sin(beta) / (v.LENGTH / 2)
+            centres.append(v.position + CIRCLE_OFFSETS[:, None] * direction)
+            velocities.append(centre_velocity + (yaw_rate * CIRCLE_OFFSETS)[:, None] * normal)
+        return np.array(centres), np.array(velocities)
+
+    def _measure(self) -> dict:
+        """Distances, reference-line projections and termination geometry of the current state."""
+        ego = self.vehicle
+        others = [v for v in self.road.vehicles if v is not ego]
+        ego_circles = ego.position + CIRCLE_OFFSETS[:, None] * ego.direction
+        other_circles, other_velocities = self._circles(others)
+        if others:
+            gaps = np.linalg.norm(ego_circles[None, :, None] - other_circles[:, None, :], axis=-1) - 2 * CIRCLE_RADIUS
+            d_veh = float(gaps.min())
+        else:
+            d_veh = np.inf
+        boundary, boundary_distances = self.drivable_area.closest_points(ego_circles)
+        d_road = float(boundary_distances.min()) - CIRCLE_RADIUS
+        corners = ego.polygon()[:4]
+        on_road = bool(np.all(self.drivable_area.contains(corners)))
+        local = rotation(self.exit_arm).T @ ego.position
+        arrived = bool(local[1] >= BOX_HALF_SIZE + self.config["arrival_distance"] and -2 * LANE_WIDTH <= local[0] <= 0.0)
+
+        errors, projections = [], []
+        yaw_rate = ego.yaw_rate
+        for line in self.reference_lines:
+            point, arc, heading = line.project(ego.position)
+            error = np.array(
+                [
+                    (point[0] - ego.position[0]) / self.config["reward_position_scale"],
+                    (point[1] - ego.position[1]) / self.config["reward_position_scale"],
+                    (self.config["reference_speed"] - ego.speed) / self.config["reward_speed_scale"],
+                    (0.0 - ego.lateral_speed) / self.config["reward_speed_scale"],
+                    utils.wrap_to_pi(heading - ego.heading),
+                    0.0 - yaw_rate,
+                ]
+            )
+            errors.append(float(error @ (Q_WEIGHTS * error)))
+            projections.append(arc)
+        best = int(np.argmin(errors))
+        line = self.reference_lines[best]
+        return {
+            "others": others,
+            "other_circles": other_circles,
+            "other_velocities": other_velocities,
+            "ego_circles": ego_circles,
+            "d_veh": d_veh,
+            "d_road": d_road,
+            "boundary": boundary.reshape(-1, 2)[boundary_distances.ravel() <= self.config["boundary_radius"]],
+            "on_road": on_road,
+            "arrived": arrived,
+            "r_ref": errors[best],
+            "line": line,
+            "arc": projections[best],
+            "remaining": max(line.goal - projections[best], 0.0),
+        }
+
+    # ------------------------------------------------------------------ reward (E32-E33)
+
+    def _rewards_terms(self, action: np.ndarray, crashed: bool, arrived: bool) -> dict[str, float]:
+        """Every term of E32-E33; the reward is their sum (choices in docs/environment.md, "Paper mapping: reward")."""
+        m = self._measurements
+        delta_u = action - self.previous_action
+        d_veh = m["d_veh"]
+        if d_veh > 5.0:
+            r_safe = 0.0
+        elif d_veh > 0.5:
+            r_safe = -(1.0 - d_veh / 5.0)
+        else:
+            r_safe = -3.0 * (1.0 - d_veh / 5.0)
+        d_des = m["remaining"] / self._initial_remaining
+        return {
+            "collision": float(self.config["collision_reward"]) if crashed else 0.0,  # E32b
+            "arrival": float(self.config["arrived_reward"]) if arrived else 0.0,  # E32c
+            "reference": 3.0 / (1.0 + m["r_ref"]),  # E33a-b
+            "action": -float(action @ (R_U_WEIGHTS * action) + delta_u @ (R_DELTA_WEIGHTS * delta_u)),  # E33c, r_act
+            "destination": -float(d_des**2),  # E33c, r_des
+            "safety": r_safe,  # E33d
+        }
+
+    # ------------------------------------------------------------------ observation (IV-B-1)
+
+    def _to_frame(self, vectors: np.ndarray) -> np.ndarray:
+        """Rotate world vectors (..., 2) into the observation frame F (x along the ego's approach direction)."""
+        return vectors @ self.frame_rotation.T
+
+    def _observed_vehicles(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Relative positions, relative velocities (world frame) and headings of the observed vehicles, closest first."""
+        ego = self.vehicle
+        others = self._measurements["others"]
+        n = self.config["n_vehicles"]
+        if not others:
+            return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
+        if self.config["fast_paths"]:
+            positions = np.array([v.position for v in others])
+            distances = np.linalg.norm(positions - ego.position, axis=1)
+            order = [i for i in np.argsort(distances, kind="stable") if distances[i] < self.config["perception_distance"]][:n]
+            chosen = [others[i] for i in order]
+            if not chosen:
+                return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
+            velocities = np.array([v.velocity for v in chosen])
+            return positions[order] - ego.position, velocities - ego.velocity, np.array([v.heading for v in chosen])
+        # Plain path: highway-env's observation route (per-vehicle dictionaries through pandas)
+        close = [v for v in others if np.linalg.norm(v.position - ego.position) < self.config["perception_distance"]]
+        close = sorted(close, key=lambda v: np.linalg.norm(v.position - ego.position))[:n]
+        if not close:
+            return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
+        df = pd.DataFrame.from_records([v.to_dict(ego) for v in close])[["x", "y", "vx", "vy", "heading"]]
+        values = df.values
+        return values[:, 0:2], values[:, 2:4], values[:, 4]
+
+    def _observe(self) -> np.ndarray:
+        ego = self.vehicle
+        m = self._measurements
+        layout = self.observation_layout
+        yaw_rate = ego.yaw_rate
+        ego_features = np.array(
+            [
+                1.0,
+                *(self._to_frame(ego.position) / POSITION_SCALE),
+                ego.speed / SPEED_SCALE,  # longitudinal velocity v_x of the centre (body frame)
+                ego.lateral_speed / SPEED_SCALE,  # lateral velocity v_y of the centre (body frame)
+                utils.wrap_to_pi(ego.heading - self.frame_heading) / np.pi,
+                yaw_rate / YAW_RATE_SCALE,
+                min(m["d_veh"], D_VEH_SCALE) / D_VEH_SCALE,
+                min(m["d_road"], D_ROAD_SCALE) / D_ROAD_SCALE,
+                m["remaining"] / self._initial_remaining,
+            ]
+        )
+        vehicles = np.zeros((layout.n_vehicles, 6))
+        rel_positions, rel_velocities, headings = self._observed_vehicles()
+        k = len(headings)
+        vehicles[:k, 0] = 1.0
+        vehicles[:k, 1:3] = self._to_frame(rel_positions) / RELATIVE_SCALE
+        vehicles[:k, 3:5] = self._to_frame(rel_velocities) / SPEED_SCALE
+        vehicles[:k, 5] = utils.wrap_to_pi(headings - self.frame_heading) / np.pi
+        line = m["line"]
+        waypoints = line.points_at(m["arc"] + self.config["waypoint_spacing"] * np.arange(1, layout.n_waypoints + 1))
+        waypoints = self._to_frame(waypoints - ego.position) / RELATIVE_SCALE
+        task = np.array([float(self.task == turn) for turn in TURNS])
+        obs = np.concatenate([ego_features, vehicles.ravel(), waypoints.ravel(), task, self.previous_action])
+        return np.clip(obs, -OBS_BOUND, OBS_BOUND).astype(np.float32)
+
+    # ------------------------------------------------------------------ safety-filter view
+
+    def scene(self) -> Scene:
+        """
+        Plain description of the current step for the safety filter (conventions in ``sb3_usdc/safety/scene.py``).
+
+        Obstacles: three circles (radius :data:`CIRCLE_RADIUS`) per surrounding vehicle within
+        ``perception_distance``, with the velocity over ground of each circle centre. Boundary points: for every kerb
+        element (8 straight kerbs, 4 corner arcs) its closest point to each ego circle centre, kept when within
+        ``boundary_radius``.
+        """
+        ego = self.vehicle
+        m = self._measurements
+        near = [
+            i
+            for i, v in enumerate(m["others"])
+            if np.linalg.norm(v.position - ego.position) < self.config["perception_distance"]
+        ]
+        return Scene(
+            ego_state=np.array([*ego.rear_axle, ego.speed, ego.heading]),
+            wheelbase=ego.WHEELBASE,
+            ego_circle_offsets=ego.REAR_AXLE_OFFSET + CIRCLE_OFFSETS,
+            ego_radius=CIRCLE_RADIUS,
+            obstacle_centers=m["other_circles"][near].reshape(-1, 2),
+            obstacle_radii=np.full(3 * len(near), CIRCLE_RADIUS),
+            obstacle_velocities=m["other_velocities"][near].reshape(-1, 2),
+            boundary_points=np.unique(m["boundary"], axis=0),
+            action_low=self.action_low,
+            action_high=self.action_high,
+            dt=self.dt,
+        )

@@ -1,0 +1,150 @@
+"""``python -m sb3_usdc.evaluate``: the paper's Table I for our own trained models.
+
+Loads one zip per training seed, runs ``--episodes`` test episodes per task (default 200, policy at 10 Hz as in the
+paper) with the chosen safety-filter mode and prints SR / FR / CR / AER / AEV per task and their MEAN, aggregated
+over seeds; writes every episode as CSV and the table as JSON. Episode ``i`` of every task is reset with seed
+``--seed + i``: the same zip, mode and seed give the same table. ``--table a.json b.json`` prints one table from
+several earlier evaluations (e.g. all five methods).
+
+Examples::
+
+    python -m sb3_usdc.evaluate runs/usdc_s0.zip runs/usdc_s1.zip --algo usdc --filter-mode usdc --name USDC
+    python -m sb3_usdc.evaluate runs/usdc_s0.zip --algo usdc --filter-mode direct --name Dir-CBF
+    python -m sb3_usdc.evaluate --table docs/results/*.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from tqdm.auto import tqdm
+
+from sb3_usdc.envs import ENV_ID, register_envs
+from sb3_usdc.evaluation import EpisodeResult, aggregate_seeds, episode_outcome, format_table, table_rows, write_results
+from sb3_usdc.zoo import ALGORITHMS
+
+TASKS = ("left", "straight", "right")
+FILTER_MODES = ("off", "usdc", "direct")
+
+
+def make_test_env(
+    task: str, filter_mode: str, model: Any, env_config: dict | None = None, render_mode: str | None = None
+) -> gym.Env:
+    """The intersection at the test policy frequency (10 Hz) for one task, behind the safety filter if asked."""
+    register_envs()
+    env = gym.make(ENV_ID, config={"policy_frequency": 10, **(env_config or {}), "task": task}, render_mode=render_mode)
+    if filter_mode == "off":
+        return env
+    from sb3_usdc.safety import HOCBFSafetyFilter, attach_model
+
+    env = HOCBFSafetyFilter(env, mode=filter_mode)
+    if filter_mode == "usdc":
+        attach_model(env, model)
+    return env
+
+
+def run_episode(model: Any, env: gym.Env, seed: int, task: str) -> EpisodeResult:
+    """One deterministic test episode."""
+    obs, info = env.reset(seed=seed)
+    total, speeds, done, length = 0.0, [], False, 0
+    while not done:
+        action, _ = model.predict(obs, deterministic=True)
+        obs, reward, terminated, truncated, info = env.step(action)
+        total += float(reward)
+        speeds.append(float(info["speed"]))
+        length += 1
+        done = terminated or truncated
+    return EpisodeResult(task, episode_outcome(info), total, float(np.mean(speeds)), length, seed)
+
+
+def evaluate_model(
+    model: Any,
+    episodes: int,
+    seed: int,
+    filter_mode: str,
+    tasks: tuple[str, ...] = TASKS,
+    env_config: dict | None = None,
+    progress: bool = True,
+) -> list[EpisodeResult]:
+    """``episodes`` test episodes of every task (episode ``i`` reset with ``seed + i``)."""
+    results = []
+    bar = tqdm(total=episodes * len(tasks), disable=not progress, desc="episodes")
+    for task in tasks:
+        env = make_test_env(task, filter_mode, model, env_config)
+        for i in range(episodes):
+            results.append(run_episode(model, env, seed + i, task))
+            bar.update()
+        env.close()
+    bar.close()
+    return results
+
+
+def load_model(path: str, algo: str) -> Any:
+    """Load a zip with the named algorithm, with a one-transition replay buffer (nothing to train)."""
+    if algo not in ALGORITHMS:
+        raise ValueError(f"--algo must be one of {sorted(ALGORITHMS)}, got {algo!r}")
+    return ALGORITHMS[algo].load(path, device="cpu", buffer_size=1)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("models", nargs="*", help="one zip per training seed")
+    parser.add_argument("--algo", default="usdc", choices=sorted(ALGORITHMS))
+    parser.add_argument("--filter-mode", default="off", choices=FILTER_MODES)
+    parser.add_argument("--name", default=None, help="method name in the table (default: algo and mode)")
+    parser.add_argument("--episodes", type=int, default=200, help="test episodes per task")
+    parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
+    parser.add_argument("--seed", type=int, default=10_000, help="reset seed of the first episode of every task")
+    parser.add_argument("--env-config", type=json.loads, default=None, help="JSON dict of extra env config")
+    parser.add_argument("--out", type=Path, default=None, help="output stem for .csv/.json (default: next to the model)")
+    parser.add_argument("--table", nargs="+", type=Path, default=None, help="print one table from earlier JSON results")
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+
+    if args.table:
+        merged: dict[str, Any] = {}
+        seeds: dict[str, int] = {}
+        for path in args.table:
+            data = json.loads(path.read_text())
+            merged[data["name"]] = data["table"]
+            seeds[data["name"]] = data["n_seeds"]
+        print(format_table(merged, seeds))
+        return
+    if not args.models:
+        parser.error("give model zips to evaluate, or --table JSON files")
+    if args.episodes < 1:
+        parser.error("--episodes must be >= 1")
+
+    name = args.name or f"{args.algo} (filter {args.filter_mode})"
+    episodes, per_seed = {}, []
+    for path in args.models:
+        model = load_model(path, args.algo)
+        results = evaluate_model(
+            model, args.episodes, args.seed, args.filter_mode, tuple(args.tasks), args.env_config, not args.no_progress
+        )
+        episodes[path] = results
+        per_seed.append(table_rows(results))
+    table = aggregate_seeds(per_seed)
+    out = args.out or Path(args.models[0]).with_suffix("").with_name(f"{Path(args.models[0]).stem}_eval_{args.filter_mode}")
+    record = {
+        "name": name,
+        "n_seeds": len(args.models),
+        "models": args.models,
+        "algo": args.algo,
+        "filter_mode": args.filter_mode,
+        "episodes_per_task": args.episodes,
+        "seed": args.seed,
+        "table": table,
+    }
+    csv_path, json_path = write_results(out, episodes, record)
+    print(format_table({name: table}, {name: len(args.models)}))
+    print(f"\nepisodes: {csv_path}\ntable: {json_path}")
+
+
+if __name__ == "__main__":
+    main()

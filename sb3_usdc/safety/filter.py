@@ -1,0 +1,309 @@
+"""The HOCBF safety filter without gym: rows (E24-E27), uncertainty margin (E29-E30), QP (E28) and its ladder.
+
+The QP works in ``u = [a_lon, tan(delta_f)]`` (physical units); :class:`SafetyFilter` takes and returns physical
+``[a_lon, delta_f]`` like :class:`~sb3_usdc.safety.scene.Scene`'s bounds.
+
+Infeasibility ladder (every returned ``u`` is re-checked against the rows of its stage; ``u_RL`` is never
+returned because a solve failed):
+
+1. ``"none"``: the clipped ``u_RL`` already meets the exact TTCBF condition ``g_i(u_RL) >= W(sigma_JU)`` of every
+   row: no solve.
+2. ``"hard"``: the QP with the full margin ``W(sigma_JU)``.
+3. ``"relaxed"``: the QP with the plain TTCBF margin ``W(0) = Gamma * dt^3`` (skipped when ``W(sigma_JU) = W(0)``).
+4. ``"soft"``: ``min 1/2 |u - u_RL|^2 + rho * sum(s)`` with an L1 slack ``s >= 0`` on every normalised row
+   (margin ``W(0)``), box hard; solved by Clarabel for either back-end (this QP has ``2 + rows`` variables:
+   through cvxpy for ``"cvxpy"``, directly for ``"fast"``). The solution is accepted only if its soft objective
+   is no worse than that of the clipped ``u_RL`` and of the emergency action (a certificate against solvers
+   that report success with a wrong point).
+5. ``"emergency"``: full braking ``a_lon = a_min`` with the steering (from a grid over the box) that minimises the
+   largest row violation. Pure numpy, it cannot fail.
+
+A solution is accepted when its status is ``"optimal"`` or ``"inaccurate"``, it is finite, inside the box (to
+``tol``) and, for the hard stages, violates no row by more than ``tol``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sb3_usdc.safety.constraints import (
+    ROAD_MODELS,
+    barrier_values,
+    linearize_rows,
+    normalize_rows,
+    row_violation,
+    select_pairs,
+    ttcbf_values,
+)
+from sb3_usdc.safety.qp import BACKENDS, ClarabelSoftQP, CvxpyQP, QPSolution, make_backend
+from sb3_usdc.safety.scene import Scene
+
+MARGIN_FORMS = ("multiplicative", "additive")
+STAGES = ("none", "hard", "relaxed", "soft", "emergency")
+
+
+def uncertainty_margin(gamma: float, dt: float, sigma_ju: float, form: str = "multiplicative", gain: float = 1.0) -> float:
+    """
+    ``W(sigma_JU)`` replacing ``Gamma * dt^3`` on the right-hand side of the TTCBF rows (E29-E30).
+
+    * ``"multiplicative"``: ``W = Gamma * dt^3 * (1 + gain * sigma_JU)``
+    * ``"additive"``: ``W = Gamma * dt^3 + gain * sigma_JU`` (``gain`` in m^2 per unit of sigma_JU)
+
+    Both are increasing in ``sigma_JU`` (negative values count as 0) and give the plain TTCBF at ``sigma_JU = 0``.
+    """
+    base = gamma * dt**3
+    sigma = max(float(sigma_ju), 0.0)
+    if form == "multiplicative":
+        return base * (1.0 + gain * sigma)
+    if form == "additive":
+        return base + gain * sigma
+    raise ValueError(f"Unknown margin form {form!r}, expected one of {MARGIN_FORMS}")
+
+
+def critic_vote(cvar_rl: np.ndarray, cvar_cbf: np.ndarray, percentile: float) -> tuple[float, bool]:
+    """
+    The switching rule of E31.
+
+    :param cvar_rl: per-member CVaR of ``u_RL``, shape (n_critics,)
+    :param cvar_cbf: per-member CVaR of ``u_CBF``, shape (n_critics,)
+    :param percentile: ``p``, the percentile of the current sigma_JU in its running buffer, in [0, 1]
+    :return: the share of members with ``CVaR(s, u_RL) >= CVaR(s, u_CBF)`` and whether ``u_RL`` is executed
+        (share strictly above ``p``)
+    """
+    share = float(np.mean(np.asarray(cvar_rl) >= np.asarray(cvar_cbf)))
+    return share, share > percentile
+
+
+@dataclass
+class FilterResult:
+    """
+    Output of :meth:`SafetyFilter.solve`.
+
+    :param action: ``u_CBF`` in physical units ``[a_lon, delta_f]``
+    :param stage: ladder stage used (:data:`STAGES`)
+    :param max_violation: largest violation of the returned ``u`` on the normalised linear rows of its stage
+        (margin ``W(sigma_JU)`` for ``"none"``/``"hard"``, ``W(0)`` below), in ``u`` units
+    :param ttcbf_residual: ``min_i g_i(u) - W`` of the exact (nonlinear) TTCBF condition at the returned ``u``
+        with that stage's margin (negative: violated); ``inf`` without rows
+    :param solve_time: seconds spent in QP back-ends (all stages and linearisations)
+    :param margin: ``W(sigma_JU)`` of the hard stage (m^2)
+    :param n_rows: number of constraint rows
+    :param min_h: smallest ``h`` over the rows now (negative: already overlapping); ``inf`` without rows
+    :param statuses: raw back-end statuses of every solve, in order
+    """
+
+    action: np.ndarray
+    stage: str
+    max_violation: float
+    ttcbf_residual: float
+    solve_time: float
+    margin: float
+    n_rows: int
+    min_h: float
+    statuses: list[str]
+
+
+class SafetyFilter:
+    """
+    Uncertainty-embedded HOCBF safety filter (paper section III-B) on a :class:`~sb3_usdc.safety.scene.Scene`.
+
+    :param n_obstacles: ``N``, obstacle circles constrained (each against the 3 ego circles)
+    :param n_boundary: ``M``, (ego circle, boundary point) pairs constrained
+    :param decay: ``lambda`` of the class-K function ``alpha(h) = lambda * h`` (E11: ``0 < lambda <= 1``)
+    :param gamma: ``Gamma`` of E25 (m^2 / s^3): the plain margin is ``Gamma * dt^3``
+    :param margin_form: ``"multiplicative"`` or ``"additive"`` (:func:`uncertainty_margin`)
+    :param margin_gain: gain of sigma_JU in the margin (>= 0)
+    :param constant_velocity: predict obstacles at constant velocity in ``h_dot``, ``h_ddot`` (False: static)
+    :param road_model: road rows as ``"half_plane"`` barriers (default) or E24's fixed ``"point"``
+        (:func:`~sb3_usdc.safety.constraints.barrier_derivatives`)
+    :param backend: hard-QP back-end, ``"fast"`` (exact enumeration) or ``"cvxpy"`` (Clarabel)
+    :param n_linearizations: linearisations of the offset-circle rows per step: 1 expands around the clipped
+        ``u_RL``; each further one re-expands around the previous solution and solves again
+    :param soft_penalty: ``rho`` of the soft stage
+    :param tol: acceptance tolerance on normalised rows and on the box
+    """
+
+    def __init__(
+        self,
+        n_obstacles: int = 6,
+        n_boundary: int = 8,
+        decay: float = 0.1,
+        gamma: float = 50.0,
+        margin_form: str = "multiplicative",
+        margin_gain: float = 1.0,
+        constant_velocity: bool = True,
+        road_model: str = "half_plane",
+        backend: str = "fast",
+        n_linearizations: int = 1,
+        soft_penalty: float = 100.0,
+        tol: float = 1e-6,
+    ):
+        if backend not in BACKENDS:
+            raise ValueError(f"Unknown QP back-end {backend!r}, expected one of {BACKENDS}")
+        if road_model not in ROAD_MODELS:
+            raise ValueError(f"Unknown road model {road_model!r}, expected one of {ROAD_MODELS}")
+        if margin_form not in MARGIN_FORMS:
+            raise ValueError(f"Unknown margin form {margin_form!r}, expected one of {MARGIN_FORMS}")
+        if n_obstacles < 0 or n_boundary < 0 or n_obstacles + n_boundary == 0:
+            raise ValueError(f"n_obstacles and n_boundary must be >= 0 and not both 0, got {n_obstacles}, {n_boundary}")
+        if not 0.0 < decay <= 1.0:
+            raise ValueError(f"decay (lambda) must be in (0, 1], got {decay}")
+        for name, value in (("gamma", gamma), ("margin_gain", margin_gain), ("soft_penalty", soft_penalty), ("tol", tol)):
+            if value < 0 or not np.isfinite(value):
+                raise ValueError(f"{name} must be finite and >= 0, got {value}")
+        if n_linearizations < 1:
+            raise ValueError(f"n_linearizations must be >= 1, got {n_linearizations}")
+        self.n_obstacles = n_obstacles
+        self.n_boundary = n_boundary
+        self.decay = decay
+        self.gamma = gamma
+        self.margin_form = margin_form
+        self.margin_gain = margin_gain
+        self.constant_velocity = constant_velocity
+        self.road_model = road_model
+        self.backend_name = backend
+        self.n_linearizations = n_linearizations
+        self.n_rows = 3 * n_obstacles + n_boundary
+        self.soft_penalty = soft_penalty
+        self.tol = tol
+        self.backend = make_backend(backend, self.n_rows, soft_penalty)
+        # the soft stage needs a slack QP: the cvxpy problem for the reference back-end, Clarabel directly otherwise
+        self.soft_backend = self.backend if isinstance(self.backend, CvxpyQP) else ClarabelSoftQP(soft_penalty)
+
+    def margin(self, dt: float, sigma_ju: float) -> float:
+        """``W(sigma_JU)`` for this filter's settings."""
+        return uncertainty_margin(self.gamma, dt, sigma_ju, self.margin_form, self.margin_gain)
+
+    @staticmethod
+    def qp_box(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+        """The input box in QP units ``[a_lon, tan(delta_f)]``."""
+        if np.any(np.abs(scene.action_low[1:]) >= np.pi / 2) or np.any(np.abs(scene.action_high[1:]) >= np.pi / 2):
+            raise ValueError("Steering bounds must lie inside (-pi/2, pi/2)")
+        return (
+            np.array([scene.action_low[0], np.tan(scene.action_low[1])]),
+            np.array([scene.action_high[0], np.tan(scene.action_high[1])]),
+        )
+
+    def solve(self, scene: Scene, u_rl: np.ndarray, sigma_ju: float = 0.0) -> FilterResult:
+        """
+        ``u_CBF`` for the physical action ``u_rl = [a_lon, delta_f]`` (E28 with the margin ``W(sigma_JU)``).
+
+        :param scene: the current scene
+        :param u_rl: physical RL action
+        :param sigma_ju: joint uncertainty of ``u_RL`` (0 gives the plain TTCBF)
+        """
+        low, high = self.qp_box(scene)
+        u_rl = np.asarray(u_rl, dtype=np.float64)
+        target = np.clip(np.array([u_rl[0], np.tan(u_rl[1])]), low, high)
+        w_full, w_plain = self.margin(scene.dt, sigma_ju), self.margin(scene.dt, 0.0)
+        pairs = select_pairs(scene, self.n_obstacles, self.n_boundary, self.constant_velocity, self.road_model)
+        if len(pairs) == 0:
+            return FilterResult(self._physical(target), "none", 0.0, float("inf"), 0.0, w_full, 0, float("inf"), [])
+        min_h = float(np.min(barrier_values(scene.ego_state, pairs)))
+        state, wheelbase, dt = scene.ego_state, scene.wheelbase, scene.dt
+        matrix, rhs = linearize_rows(state, pairs, target, wheelbase, dt, self.decay)
+        residual = float(np.min(matrix @ target - rhs)) - w_full
+        if residual >= 0.0:
+            # exact check: at the nominal action the linearisation equals g(u), so no row binds
+            return FilterResult(self._physical(target), "none", 0.0, residual, 0.0, w_full, len(pairs), min_h, [])
+        statuses: list[str] = []
+        solve_time = 0.0
+        nominal = target
+        iterates = []
+        for iteration in range(self.n_linearizations):
+            if iteration > 0:
+                matrix, rhs = linearize_rows(state, pairs, nominal, wheelbase, dt, self.decay)
+            matrix, rhs, norms = normalize_rows(matrix, rhs)
+            u, stage, margin, violation, spent = self._ladder(matrix, rhs, norms, low, high, target, w_full, w_plain, statuses)
+            solve_time += spent
+            residual = float(np.min(ttcbf_values(state, pairs, u, wheelbase, dt, self.decay)) - margin)
+            iterates.append((u, stage, margin, violation, residual))
+            if stage not in ("hard", "relaxed") or np.max(np.abs(u - nominal)) <= 1e-9:
+                break
+            nominal = u
+        u, stage, _, violation, residual = self._best_iterate(iterates, target)
+        return FilterResult(self._physical(u), stage, violation, residual, solve_time, w_full, len(pairs), min_h, statuses)
+
+    @staticmethod
+    def _best_iterate(iterates: list[tuple[np.ndarray, str, float, float, float]], target: np.ndarray) -> tuple:
+        """Among the linearisation iterates, the nearest to ``target`` that meets the exact TTCBF condition, else
+        the one that violates it least."""
+        valid = [it for it in iterates if it[4] >= -1e-9]
+        if valid:
+            return min(valid, key=lambda it: float(np.sum((it[0] - target) ** 2)))
+        return max(iterates, key=lambda it: it[4])
+
+    @staticmethod
+    def _physical(u: np.ndarray) -> np.ndarray:
+        return np.array([u[0], np.arctan(u[1])])
+
+    def _accept(self, solution: QPSolution, matrix: np.ndarray, rhs: np.ndarray, low: np.ndarray, high: np.ndarray) -> bool:
+        if solution.status not in ("optimal", "inaccurate") or solution.u is None or not np.all(np.isfinite(solution.u)):
+            return False
+        in_box = bool(np.all(solution.u >= low - self.tol) and np.all(solution.u <= high + self.tol))
+        return in_box and row_violation(matrix, rhs, solution.u) <= self.tol
+
+    def _ladder(
+        self,
+        matrix: np.ndarray,
+        rhs: np.ndarray,
+        norms: np.ndarray,
+        low: np.ndarray,
+        high: np.ndarray,
+        target: np.ndarray,
+        w_full: float,
+        w_plain: float,
+        statuses: list[str],
+    ) -> tuple[np.ndarray, str, float, float, float]:
+        """One pass down the ladder from ``"hard"`` (module docstring). Returns u, stage, margin, violation, time."""
+        spent = 0.0
+        full = rhs + w_full / norms
+        stages = [("hard", w_full, full)]
+        if w_full > w_plain:
+            stages.append(("relaxed", w_plain, rhs + w_plain / norms))
+        for stage, margin, b in stages:
+            solution = self.backend.solve(matrix, b, low, high, target)
+            spent += solution.solve_time
+            statuses.append(f"{stage}:{solution.raw_status}")
+            if self._accept(solution, matrix, b, low, high):
+                u = np.clip(solution.u, low, high)
+                return u, stage, margin, row_violation(matrix, b, u), spent
+        plain = rhs + w_plain / norms
+        # rows violated (or satisfied) everywhere in the box only add a constant to the soft objective beyond these
+        # bounds: clipping b there leaves the optimum unchanged and keeps the solver's data well scaled
+        reach_low = np.sum(np.minimum(matrix * low, matrix * high), axis=1)
+        reach_high = np.sum(np.maximum(matrix * low, matrix * high), axis=1)
+        solution = self.soft_backend.solve_soft(matrix, np.clip(plain, reach_low - 1.0, reach_high + 1.0), low, high, target)
+        spent += solution.solve_time
+        statuses.append(f"soft:{solution.raw_status}")
+        emergency = self.emergency_action(matrix, plain, low, high)
+        if self._accept(solution, np.zeros((0, 2)), np.zeros(0), low, high):
+            u = np.clip(solution.u, low, high)
+            # certificate: the soft optimum cannot be worse than the two points we know (clipped u_RL, braking)
+            best_known = min(self._soft_objective(matrix, plain, target, c) for c in (target, emergency))
+            if self._soft_objective(matrix, plain, target, u) <= best_known + 1e-6 * (1.0 + abs(best_known)):
+                return u, "soft", w_plain, row_violation(matrix, plain, u), spent
+            statuses.append("soft:rejected")
+        return emergency, "emergency", w_plain, row_violation(matrix, plain, emergency), spent
+
+    def _soft_objective(self, matrix: np.ndarray, rhs: np.ndarray, target: np.ndarray, u: np.ndarray) -> float:
+        """``1/2 |u - u_RL|^2 + rho * sum_i max(0, b_i - A_i u)``: the objective of the soft stage."""
+        return float(0.5 * np.sum((u - target) ** 2) + self.soft_penalty * np.sum(np.maximum(rhs - matrix @ u, 0.0)))
+
+    @staticmethod
+    def emergency_action(
+        matrix: np.ndarray, rhs: np.ndarray, low: np.ndarray, high: np.ndarray, n_grid: int = 21
+    ) -> np.ndarray:
+        """Full braking with the grid steering (including straight ahead, if in the box) of least row violation."""
+        steering = np.unique(np.clip(np.append(np.linspace(low[1], high[1], n_grid), 0.0), low[1], high[1]))
+        candidates = np.stack([np.full_like(steering, low[0]), steering], axis=1)
+        worst = np.max(rhs[None, :] - candidates @ matrix.T, axis=1) if len(rhs) else np.zeros(len(steering))
+        return candidates[int(np.argmin(worst))]
+
+    def __repr__(self) -> str:
+        return (
+            f"SafetyFilter(N={self.n_obstacles}, M={self.n_boundary}, decay={self.decay}, gamma={self.gamma}, "
+            f"margin={self.margin_form}:{self.margin_gain}, backend={self.backend_name})"
+        )

@@ -1,0 +1,118 @@
+"""Table I metrics and the evaluation command."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import pytest
+
+from sb3_usdc import ENV_ID, USDC
+from sb3_usdc.evaluate import evaluate_model
+from sb3_usdc.evaluation import EpisodeResult, aggregate_seeds, episode_outcome, format_table, table_rows, task_metrics
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def episodes_of(task, outcomes, rewards, speeds):
+    return [EpisodeResult(task, o, r, v, 10, i) for i, (o, r, v) in enumerate(zip(outcomes, rewards, speeds, strict=True))]
+
+
+def test_task_metrics_by_hand():
+    metrics = task_metrics(
+        episodes_of("left", ["success", "success", "frozen", "collision"], [100, 60, -20, -40], [8, 6, 2, 4])
+    )
+    assert (metrics["SR"], metrics["FR"], metrics["CR"]) == (50.0, 25.0, 25.0)
+    assert metrics["AER"] == pytest.approx(25.0) and metrics["AER_std"] == pytest.approx(57.0088, rel=1e-4)
+    assert metrics["AEV"] == pytest.approx(5.0) and metrics["AEV_std"] == pytest.approx(5**0.5)
+    with pytest.raises(ValueError):
+        task_metrics([])
+    with pytest.raises(ValueError, match="outcome"):
+        EpisodeResult("left", "crashed", 0.0, 0.0, 1, 0)
+
+
+def test_outcome_from_info():
+    assert episode_outcome({"arrived": True, "crashed": False}) == "success"
+    assert episode_outcome({"arrived": False, "crashed": True}) == "collision"
+    assert episode_outcome({"arrived": False, "crashed": False, "frozen": True}) == "frozen"
+
+
+def test_mean_row_and_seed_aggregation():
+    seed0 = table_rows(
+        episodes_of("left", ["success", "collision"], [10, 0], [5, 5])
+        + episodes_of("right", ["success"] * 2, [30, 30], [7, 9])
+    )
+    assert list(seed0) == ["left", "right", "MEAN"]
+    assert seed0["MEAN"]["SR"] == 75.0 and seed0["MEAN"]["AER"] == pytest.approx(17.5)
+    assert seed0["MEAN"]["AER_std"] == pytest.approx((5.0 + 0.0) / 2)
+    seed1 = table_rows(
+        episodes_of("left", ["success"] * 2, [10, 10], [5, 5]) + episodes_of("right", ["frozen"] * 2, [0, 0], [1, 1])
+    )
+    agg = aggregate_seeds([seed0, seed1])
+    assert agg["left"]["SR"] == (75.0, 25.0)
+    for row in agg.values():
+        assert sum(row[m][0] for m in ("SR", "FR", "CR")) == pytest.approx(100.0)
+    text = format_table({"USDC": agg}, {"USDC": 2})
+    assert "| LT | USDC | 75.0 ± 25.0 |" in text and "| MEAN | USDC |" in text
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    path = tmp_path_factory.mktemp("model") / "tiny.zip"
+    model = USDC(
+        "MlpPolicy",
+        gym.make(ENV_ID),
+        n_critics=2,
+        n_quantiles=4,
+        learning_starts=10,
+        batch_size=8,
+        buffer_size=100,
+        policy_kwargs=dict(net_arch=[8]),
+        seed=0,
+    )
+    model.learn(20)
+    model.save(path)
+    return path
+
+
+def test_evaluation_is_reproducible(tiny_model):
+    model = USDC.load(tiny_model, buffer_size=1)
+    first = evaluate_model(model, episodes=1, seed=3, filter_mode="off", tasks=("right",), progress=False)
+    again = evaluate_model(model, episodes=1, seed=3, filter_mode="off", tasks=("right",), progress=False)
+    assert first == again and first[0].task == "right" and first[0].seed == 3
+
+
+def test_evaluate_command_writes_table(tiny_model, tmp_path):
+    out = tmp_path / "usdc_direct"
+    cmd = [
+        sys.executable,
+        "-m",
+        "sb3_usdc.evaluate",
+        str(tiny_model),
+        "--episodes",
+        "1",
+        "--tasks",
+        "left",
+        "--filter-mode",
+        "direct",
+        "--name",
+        "Dir-CBF",
+        "--out",
+        str(out),
+        "--no-progress",
+    ]
+    result = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "| LT | Dir-CBF |" in result.stdout and "| MEAN | Dir-CBF |" in result.stdout
+    record = json.loads(out.with_suffix(".json").read_text())
+    assert record["filter_mode"] == "direct" and record["n_seeds"] == 1
+    assert len(out.with_suffix(".csv").read_text().splitlines()) == 2
+    merged = subprocess.run(
+        [sys.executable, "-m", "sb3_usdc.evaluate", "--table", str(out.with_suffix(".json"))],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert "| LT | Dir-CBF |" in merged.stdout

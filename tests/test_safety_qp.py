@@ -1,0 +1,205 @@
+"""QP back-ends (E28): exact enumeration vs cvxpy + Clarabel, statuses, and the infeasibility ladder."""
+
+import pickle
+
+import numpy as np
+import pytest
+
+from sb3_usdc.safety.constraints import normalize_rows, row_violation
+from sb3_usdc.safety.filter import SafetyFilter
+from sb3_usdc.safety.qp import CvxpyQP, ExactQP, QPSolution, make_backend
+from sb3_usdc.safety.scene import Scene
+
+LOW = np.array([-5.0, -1.0])
+HIGH = np.array([3.0, 1.0])
+
+
+def random_feasible_problem(rng: np.random.Generator, n_rows: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    feasible = rng.uniform(LOW, HIGH)
+    matrix = rng.normal(size=(n_rows, 2))
+    rhs = matrix @ feasible - rng.exponential(0.5, size=n_rows) * (rng.random(n_rows) < 0.8)
+    matrix, rhs, _ = normalize_rows(matrix, rhs)
+    u_ref = rng.uniform(LOW - 2.0, HIGH + 2.0)
+    return matrix, rhs, u_ref
+
+
+def test_fast_and_cvxpy_agree_on_random_feasible_problems():
+    rng = np.random.default_rng(0)
+    tight = dict(tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10, tol_ktratio=1e-8)
+    fast, reference = ExactQP(), CvxpyQP(n_rows=30, solver_options=tight)
+    active = 0
+    for _ in range(1000):
+        n_rows = int(rng.integers(1, 31))
+        matrix, rhs, u_ref = random_feasible_problem(rng, n_rows)
+        a, b = fast.solve(matrix, rhs, LOW, HIGH, u_ref), reference.solve(matrix, rhs, LOW, HIGH, u_ref)
+        assert a.status == "optimal" and b.status in ("optimal", "inaccurate"), (a, b)
+        np.testing.assert_allclose(a.u, b.u, atol=1e-6)
+        assert row_violation(matrix, rhs, a.u) <= 1e-9
+        assert np.all(a.u >= LOW - 1e-9) and np.all(a.u <= HIGH + 1e-9)
+        active += a.raw_status != "unconstrained"
+    assert active > 700  # most problems have active rows
+
+
+def test_infeasible_problem_is_reported_by_both_backends():
+    matrix, rhs, _ = normalize_rows(np.array([[1.0, 0.0], [-1.0, 0.0]]), np.array([1.0, 0.0]))  # a >= 1 and a <= 0
+    for backend in (ExactQP(), CvxpyQP(n_rows=4)):
+        solution = backend.solve(matrix, rhs, LOW, HIGH, np.zeros(2))
+        assert solution.status == "infeasible" and solution.u is None
+    # outside the box only
+    matrix, rhs, _ = normalize_rows(np.array([[1.0, 0.0]]), np.array([4.0]))
+    assert ExactQP().solve(matrix, rhs, LOW, HIGH, np.zeros(2)).status == "infeasible"
+
+
+def test_soft_problem_is_always_solved_within_the_box():
+    matrix, rhs, _ = normalize_rows(np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0]]), np.array([1.0, 0.0, 5.0]))
+    solution = CvxpyQP(n_rows=3).solve_soft(matrix, rhs, LOW, HIGH, np.array([2.0, 0.0]))
+    assert solution.status == "optimal"
+    assert np.all(solution.u >= LOW - 1e-7) and np.all(solution.u <= HIGH + 1e-7)
+    assert solution.u[1] == pytest.approx(1.0, abs=1e-6)  # pushed to the box edge towards the violated row
+
+
+def test_cvxpy_statuses_are_mapped(monkeypatch):
+    backend = CvxpyQP(n_rows=2)
+    matrix, rhs, _ = normalize_rows(np.array([[1.0, 1.0]]), np.array([0.5]))
+    backend.solve(matrix, rhs, LOW, HIGH, np.zeros(2))  # builds the problems
+    problem = backend._problems["hard"]
+    for raw, expected in [
+        ("optimal_inaccurate", "inaccurate"),
+        ("infeasible_inaccurate", "infeasible"),
+        ("user_limit", "failed"),
+        ("solver_error", "failed"),
+        ("unbounded", "failed"),
+    ]:
+        monkeypatch.setattr(type(problem), "status", property(lambda self, raw=raw: raw))
+        solution = backend.solve(matrix, rhs, LOW, HIGH, np.zeros(2))
+        assert solution.status == expected and solution.raw_status == raw
+        assert (solution.u is None) == (expected not in ("optimal", "inaccurate"))
+    monkeypatch.undo()
+
+    import cvxpy as cp
+
+    def raise_error(*args, **kwargs):
+        raise cp.error.SolverError("boom")
+
+    monkeypatch.setattr(type(problem), "solve", raise_error)
+    solution = backend.solve(matrix, rhs, LOW, HIGH, np.zeros(2))
+    assert solution.status == "failed" and "boom" in solution.raw_status
+
+
+def test_cvxpy_backend_pickles_without_its_problem():
+    backend = CvxpyQP(n_rows=3)
+    matrix, rhs, _ = normalize_rows(np.array([[1.0, 0.0]]), np.array([1.0]))
+    backend.solve(matrix, rhs, LOW, HIGH, np.zeros(2))
+    clone = pickle.loads(pickle.dumps(backend))
+    assert clone._problems is None
+    np.testing.assert_allclose(clone.solve(matrix, rhs, LOW, HIGH, np.zeros(2)).u, [1.0, 0.0], atol=1e-7)
+
+
+def test_unknown_backend_is_rejected():
+    with pytest.raises(ValueError, match="back-end"):
+        make_backend("osqp", 3)
+
+
+# --- the ladder on scenes -------------------------------------------------------------------------------------
+
+
+def scene_ahead(distance: float, speed: float = 8.0, dt: float = 0.1) -> Scene:
+    """Ego (rear axle at the origin, heading +x) behind a stopped car whose rear circle is ``distance`` ahead."""
+    centers = np.array([[distance, 0.0], [distance + 1.55, 0.0], [distance + 3.1, 0.0]])
+    return Scene(
+        ego_state=np.array([0.0, 0.0, speed, 0.0]),
+        wheelbase=2.5,
+        ego_circle_offsets=np.array([-0.3, 1.25, 2.8]),
+        ego_radius=1.1,
+        obstacle_centers=centers,
+        obstacle_radii=np.full(3, 1.1),
+        obstacle_velocities=np.zeros((3, 2)),
+        dt=dt,
+    )
+
+
+@pytest.mark.parametrize("backend", ["fast", "cvxpy"])
+def test_ladder_stages(backend):
+    flt = SafetyFilter(backend=backend, margin_gain=1.0)
+    full_throttle = np.array([3.0, 0.0])
+    far = flt.solve(scene_ahead(60.0), full_throttle)
+    assert far.stage == "none" and np.allclose(far.action, full_throttle) and far.statuses == []
+    # with alpha(h) = lambda h the rows bind only in a narrow band of gaps (the acceleration enters with dt^2)
+    results = [flt.solve(scene_ahead(gap), full_throttle) for gap in np.arange(17.0, 20.0, 0.05)]
+    near = next(r for r in results if r.stage == "hard")
+    assert near.action[0] < 3.0 and near.max_violation <= 1e-6 and near.ttcbf_residual >= -1e-6
+    # a large uncertainty margin is infeasible where the plain TTCBF is not: "relaxed"
+    relaxed = flt.solve(scene_ahead(20.0), full_throttle, sigma_ju=1e5)
+    assert relaxed.stage == "relaxed" and relaxed.margin > far.margin and relaxed.max_violation <= 1e-6
+    # too close to stop: soft rows, box kept
+    soft = flt.solve(scene_ahead(6.0), full_throttle)
+    assert soft.stage == "soft" and soft.max_violation > 0
+    assert soft.action[0] == pytest.approx(-5.0, abs=1e-5) and -np.pi / 4 - 1e-9 <= soft.action[1] <= np.pi / 4 + 1e-9
+
+
+class FailingBackend:
+    """A back-end whose every solve fails (or returns garbage)."""
+
+    def __init__(self, outcome: str):
+        self.outcome = outcome
+
+    def solve(self, matrix, rhs, low, high, u_ref) -> QPSolution:
+        if self.outcome == "garbage":  # claims optimal, returns the (infeasible) reference
+            return QPSolution(u_ref.copy(), "optimal", 0.0, "lying")
+        if self.outcome == "nan":
+            return QPSolution(np.full(2, np.nan), "inaccurate", 0.0, "nan")
+        return QPSolution(None, "failed", 0.0, "solver_error")
+
+    solve_soft = solve
+
+
+@pytest.mark.parametrize("outcome", ["failed", "garbage", "nan"])
+def test_solver_failures_never_return_u_rl(outcome):
+    flt = SafetyFilter()
+    flt.backend = flt.soft_backend = FailingBackend(outcome)
+    u_rl = np.array([3.0, 0.3])
+    result = flt.solve(scene_ahead(10.0), u_rl)
+    assert result.stage == "emergency"
+    assert not np.allclose(result.action, u_rl)
+    assert result.action[0] == -5.0
+    # hard, soft (no uncertainty: no relaxed stage); a lying soft solve is caught by the objective certificate
+    assert [s.split(":")[0] for s in result.statuses][:2] == ["hard", "soft"]
+
+
+def test_hard_failure_falls_to_soft_when_only_the_hard_backend_fails():
+    flt = SafetyFilter()
+    flt.backend = FailingBackend("failed")
+    result = flt.solve(scene_ahead(10.0), np.array([3.0, 0.0]), sigma_ju=1.0)
+    assert result.stage == "soft" and [s.split(":")[0] for s in result.statuses] == ["hard", "relaxed", "soft"]
+
+
+def test_emergency_action_prefers_the_least_violating_steering():
+    matrix, rhs, _ = normalize_rows(np.array([[0.0, 1.0]]), np.array([0.5]))  # wants tan(delta) >= 0.5
+    u = SafetyFilter.emergency_action(matrix, rhs, LOW, HIGH)
+    assert u[0] == -5.0 and u[1] >= 0.5
+
+
+def test_filter_rejects_bad_configuration():
+    for kwargs, match in [
+        (dict(backend="nope"), "back-end"),
+        (dict(margin_form="exp"), "margin form"),
+        (dict(decay=0.0), "decay"),
+        (dict(decay=1.5), "decay"),
+        (dict(gamma=-1.0), "gamma"),
+        (dict(margin_gain=-0.1), "margin_gain"),
+        (dict(n_obstacles=-1), "n_obstacles"),
+        (dict(n_obstacles=0, n_boundary=0), "n_obstacles"),
+        (dict(n_linearizations=0), "n_linearizations"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            SafetyFilter(**kwargs)
+
+
+def test_soft_stage_stays_well_scaled_with_unreachable_rows():
+    """A row no action in the box can meet (e.g. a stopped ego already overlapping) must not break the soft solve."""
+    flt = SafetyFilter()
+    matrix, rhs, norms = normalize_rows(np.array([[1.0, 0.0], [0.0, 1.0]]), np.array([1e6, 0.5]))
+    u, stage, _, violation, _ = flt._ladder(matrix, rhs, norms, LOW, HIGH, np.zeros(2), 0.0, 0.0, statuses := [])
+    assert stage == "soft", statuses
+    np.testing.assert_allclose(u, [3.0, 0.5], atol=1e-5)
+    assert violation == pytest.approx(1e6 - 3.0)

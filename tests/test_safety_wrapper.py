@@ -1,0 +1,261 @@
+"""HOCBFSafetyFilter: configuration, modes, the critic vote (E31), pickling, and the callback under VecEnvs."""
+
+import pickle
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+from sb3_usdc.common.uncertainty import UncertaintyEstimate
+from sb3_usdc.safety import HOCBFSafetyFilter, SafetyFilterCallback, attach_model, critic_vote, find_safety_filter
+from sb3_usdc.safety.filter import uncertainty_margin
+from sb3_usdc.safety.synthetic import SyntheticSceneEnv
+from sb3_usdc.usdc import USDC
+
+FULL_THROTTLE = np.array([1.0, 0.0], dtype=np.float32)
+REPORT_KEYS = {
+    "mode", "stage", "executed", "executed_action", "rl_action", "cbf_action", "intervened", "max_violation",
+    "ttcbf_residual", "min_h", "n_rows", "solve_time", "filter_time", "margin", "sigma_ju", "p", "vote_share",
+}  # fmt: skip
+
+
+def close_env() -> SyntheticSceneEnv:
+    """8 m/s, a stopped car 15 m ahead: full throttle is always filtered."""
+    return SyntheticSceneEnv(vehicles=((15.0, 0.0, 0.0, 0.0),), dt=0.1, max_steps=30)
+
+
+def open_env() -> SyntheticSceneEnv:
+    """Nothing within reach: the filter never intervenes."""
+    return SyntheticSceneEnv(vehicles=((200.0, 50.0, 0.0, 0.0),), dt=0.1, max_steps=30)
+
+
+class FakeEstimator:
+    """Hand-made critic outputs: one CVaR vector for u_RL, another for any other action."""
+
+    def __init__(self, u_rl: np.ndarray, cvar_rl, cvar_cbf, sigma_ju: float = 0.0, percentile: float = 0.5):
+        self.u_rl = u_rl
+        self.cvar_rl, self.cvar_cbf = np.asarray(cvar_rl, float), np.asarray(cvar_cbf, float)
+        self.sigma_ju, self.percentile = sigma_ju, percentile
+        self.calls: list[np.ndarray] = []
+
+    def evaluate(self, observation, actions: np.ndarray) -> UncertaintyEstimate:
+        self.calls.append(np.array(actions))
+        cvar = self.cvar_rl if np.allclose(actions[0], self.u_rl) else self.cvar_cbf
+        one = np.array([self.sigma_ju])
+        return UncertaintyEstimate(cvar[None], one, one, one, np.array([self.percentile]))
+
+
+def test_critic_vote_on_hand_made_outputs():
+    rl, cbf = np.array([1.0, 2.0, 3.0, 4.0]), np.array([2.0, 2.0, 2.0, 2.0])
+    assert critic_vote(rl, cbf, 0.5) == (0.75, True)  # ties count for u_RL (>=)
+    assert critic_vote(rl, cbf, 0.75) == (0.75, False)  # strictly above p
+    assert critic_vote(cbf - 1.0, cbf, 0.0) == (0.0, False)
+    assert critic_vote(cbf + 1.0, cbf, 0.99) == (1.0, True)
+
+
+def test_margin_forms():
+    base = uncertainty_margin(50.0, 0.1, 0.0)
+    assert base == pytest.approx(50.0 * 0.1**3)
+    assert uncertainty_margin(50.0, 0.1, 2.0, "multiplicative", 0.5) == pytest.approx(base * 2.0)
+    assert uncertainty_margin(50.0, 0.1, 2.0, "additive", 0.5) == pytest.approx(base + 1.0)
+    assert uncertainty_margin(50.0, 0.1, -3.0) == base
+    sigmas = np.linspace(0.0, 10.0, 11)
+    assert np.all(np.diff([uncertainty_margin(50.0, 0.1, s) for s in sigmas]) > 0)
+
+
+@pytest.mark.parametrize(
+    "make_env, kwargs, match",
+    [
+        (close_env, dict(mode="safe"), "mode"),
+        (close_env, dict(mode="direct", backend="gurobi"), "back-end"),
+        (close_env, dict(mode="direct", gamma=-1.0), "gamma"),
+        (close_env, dict(mode="direct", n_boundary=-2), "n_obstacles and n_boundary"),
+        (close_env, dict(mode="direct", decay=2.0), "decay"),
+        (close_env, dict(mode="direct", margin_gain=-1.0), "margin_gain"),
+    ],
+)
+def test_bad_configuration_raises_at_construction(make_env, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        HOCBFSafetyFilter(make_env(), **kwargs)
+
+
+def test_bad_environments_raise_at_construction():
+    class Plain(gym.Env):
+        observation_space = gym.spaces.Box(-1, 1, (1,))
+
+        def __init__(self, action_space):
+            self.action_space = action_space
+
+    with pytest.raises(ValueError, match="Box action space"):
+        HOCBFSafetyFilter(Plain(gym.spaces.Discrete(3)))
+    with pytest.raises(ValueError, match="Box action space"):
+        HOCBFSafetyFilter(Plain(gym.spaces.Box(-1, 1, (3,))))
+    with pytest.raises(ValueError, match="scene"):
+        HOCBFSafetyFilter(Plain(gym.spaces.Box(-1, 1, (2,))))
+    env = close_env()
+    env.action_space = gym.spaces.Box(-2, 2, (2,))
+    with pytest.raises(ValueError, match="normalised"):
+        HOCBFSafetyFilter(env)
+
+
+def test_mode_off_passes_the_action_through():
+    env = HOCBFSafetyFilter(close_env(), mode="off")
+    env.reset()
+    _, _, _, _, info = env.step(FULL_THROTTLE)
+    report = info["safety"]
+    assert set(report) == REPORT_KEYS
+    assert report["stage"] == "off" and report["executed"] == "rl"
+    np.testing.assert_array_equal(report["executed_action"], FULL_THROTTLE)
+
+
+def test_mode_direct_always_filters_with_the_plain_margin():
+    env = HOCBFSafetyFilter(close_env(), mode="direct")
+    env.reset()
+    _, _, _, _, info = env.step(FULL_THROTTLE)
+    report = info["safety"]
+    assert set(report) == REPORT_KEYS
+    assert report["intervened"] and report["executed"] == "cbf" and report["stage"] in ("hard", "soft")
+    assert report["executed_action"][0] < 1.0 and report["executed_action"].dtype == np.float32
+    np.testing.assert_array_equal(report["executed_action"], report["cbf_action"])
+    assert report["margin"] == pytest.approx(50.0 * 0.1**3) and np.isnan(report["vote_share"])
+    assert report["solve_time"] > 0 and report["filter_time"] >= report["solve_time"]
+    # no intervention needed: u_RL itself, bit for bit
+    env = HOCBFSafetyFilter(open_env(), mode="direct")
+    env.reset()
+    _, _, _, _, info = env.step(FULL_THROTTLE)
+    assert info["safety"]["stage"] == "none" and info["safety"]["executed"] == "rl"
+    np.testing.assert_array_equal(info["safety"]["executed_action"], FULL_THROTTLE)
+
+
+@pytest.mark.parametrize(
+    "cvar_rl, percentile, executed", [([3, 3, 1], 0.5, "rl"), ([3, 1, 1], 0.5, "cbf"), ([3, 3, 3], 1.0, "cbf")]
+)
+def test_mode_usdc_votes_between_rl_and_cbf(cvar_rl, percentile, executed):
+    estimator = FakeEstimator(FULL_THROTTLE, cvar_rl, [2, 2, 2], sigma_ju=4.0, percentile=percentile)
+    env = HOCBFSafetyFilter(close_env(), mode="usdc", estimator=estimator)
+    env.reset()
+    _, _, _, _, info = env.step(FULL_THROTTLE)
+    report = info["safety"]
+    assert report["executed"] == executed and report["intervened"]
+    assert report["vote_share"] == pytest.approx(np.mean(np.array(cvar_rl) >= 2))
+    assert report["p"] == percentile and report["sigma_ju"] == 4.0
+    assert report["margin"] == pytest.approx(uncertainty_margin(50.0, 0.1, 4.0))
+    expected = FULL_THROTTLE if executed == "rl" else report["cbf_action"]
+    np.testing.assert_array_equal(report["executed_action"], expected)
+    assert len(estimator.calls) == 2
+    np.testing.assert_allclose(estimator.calls[1][0], report["cbf_action"])
+
+
+def test_mode_usdc_without_intervention_skips_the_vote():
+    estimator = FakeEstimator(FULL_THROTTLE, [0, 0], [5, 5])
+    env = HOCBFSafetyFilter(open_env(), mode="usdc", estimator=estimator)
+    env.reset()
+    _, _, _, _, info = env.step(FULL_THROTTLE)
+    assert info["safety"]["executed"] == "rl" and np.isnan(info["safety"]["vote_share"])
+    assert len(estimator.calls) == 1
+
+
+def test_mode_usdc_without_estimator_raises():
+    env = HOCBFSafetyFilter(close_env(), mode="usdc")
+    env.reset()
+    with pytest.raises(RuntimeError, match="attach_model"):
+        env.step(FULL_THROTTLE)
+
+
+def test_wrapper_pickles_before_and_after_use_without_a_cvxpy_problem():
+    env = HOCBFSafetyFilter(close_env(), mode="direct", backend="cvxpy")
+    pickle.loads(pickle.dumps(env))
+    env.reset()
+    env.step(FULL_THROTTLE)
+    assert env.safety_filter.backend._problems is not None
+    clone = pickle.loads(pickle.dumps(env))
+    assert clone.safety_filter.backend._problems is None
+    clone.reset()
+    _, _, _, _, info = clone.step(FULL_THROTTLE)
+    assert info["safety"]["intervened"]
+
+
+def test_find_safety_filter_through_other_wrappers():
+    inner = HOCBFSafetyFilter(close_env(), mode="direct")
+    outer = gym.wrappers.TimeLimit(gym.wrappers.RecordEpisodeStatistics(inner), 10)
+    assert find_safety_filter(outer) is inner
+    assert find_safety_filter(close_env()) is None
+
+
+def make_filtered_env() -> gym.Env:
+    return gym.wrappers.RecordEpisodeStatistics(HOCBFSafetyFilter(close_env(), mode="usdc"))
+
+
+def small_usdc(env) -> USDC:
+    return USDC(
+        "MlpPolicy", env, learning_starts=8, batch_size=8, buffer_size=200, n_critics=3, n_quantiles=5,
+        policy_kwargs=dict(net_arch=[16, 16]), seed=0,
+    )  # fmt: skip
+
+
+def test_callback_shares_the_live_estimator_with_dummy_vec_env():
+    venv = DummyVecEnv([make_filtered_env, make_filtered_env])
+    model = small_usdc(venv)
+    callback = SafetyFilterCallback(update_freq=5)
+    model.learn(total_timesteps=24, callback=callback)
+    assert callback.n_filters == 2 and callback.n_refreshes == 0
+    for env in venv.envs:
+        estimator = find_safety_filter(env).estimator
+        assert estimator.policy is model.policy and estimator.tracker is model.uncertainty_tracker
+    # after learn(): the wrappers report the executed (filtered or voted) action for the replay buffer
+    venv.reset()
+    _, _, _, infos = venv.step(np.stack([FULL_THROTTLE, FULL_THROTTLE]))
+    assert all(np.isfinite(info["safety"]["sigma_ju"]) and info["safety"]["executed"] in ("rl", "cbf") for info in infos)
+
+
+def test_callback_sends_copies_to_subproc_vec_env_and_attach_model():
+    venv = SubprocVecEnv([make_filtered_env, make_filtered_env])
+    try:
+        model = small_usdc(venv)
+        callback = SafetyFilterCallback(update_freq=5)
+        model.learn(total_timesteps=24, callback=callback)  # raises in the workers if they had no estimator
+        assert callback.n_filters == 2 and callback.n_refreshes >= 2
+        estimators = venv.get_attr("estimator")
+        assert all(e is not None and e.policy is not model.policy for e in estimators)
+        venv.env_method("set_safety_estimator", None)
+        assert attach_model(venv, model) == 2
+        venv.reset()
+        _, _, _, infos = venv.step(np.stack([FULL_THROTTLE, FULL_THROTTLE]))
+        assert all(np.isfinite(info["safety"]["sigma_ju"]) for info in infos)
+    finally:
+        venv.close()
+
+
+def test_attach_model_on_a_single_env_and_errors():
+    env = make_filtered_env()
+    model = small_usdc(DummyVecEnv([make_filtered_env]))
+    assert attach_model(env, model) == 1
+    env.reset()
+    _, _, _, _, info = env.step(FULL_THROTTLE)
+    assert np.isfinite(info["safety"]["sigma_ju"])
+    with pytest.raises(ValueError, match="not wrapped"):
+        attach_model(close_env(), model)
+    with pytest.raises(ValueError, match="no environment"):
+        attach_model(DummyVecEnv([close_env]), model)
+    with pytest.raises(ValueError, match="update_freq"):
+        SafetyFilterCallback(update_freq=-1)
+
+
+def test_filter_on_the_intersection_environment():
+    from sb3_usdc.envs import ENV_ID, register_envs
+
+    register_envs()
+    env = HOCBFSafetyFilter(gym.make(ENV_ID), mode="direct")
+    env.reset(seed=0)
+    env.action_space.seed(0)
+    stages = set()
+    for _ in range(30):
+        _, _, terminated, truncated, info = env.step(env.action_space.sample())
+        report = info["safety"]
+        stages.add(report["stage"])
+        assert np.all(np.abs(report["executed_action"]) <= 1.0) and report["n_rows"] > 0
+        assert report["stage"] != "emergency"
+        if terminated or truncated:
+            env.reset()
+    assert stages & {"hard", "soft"}  # the filter had work to do
