@@ -24,7 +24,7 @@ def test_task_metrics_by_hand():
         episodes_of("left", ["success", "success", "frozen", "collision"], [100, 60, -20, -40], [8, 6, 2, 4])
     )
     assert (metrics["SR"], metrics["FR"], metrics["CR"]) == (50.0, 25.0, 25.0)
-    assert metrics["AER"] == pytest.approx(25.0) and metrics["AER_std"] == pytest.approx(57.0088, rel=1e-4)
+    assert metrics["AER"] == pytest.approx(25.0) and metrics["AER_std"] == pytest.approx(3275**0.5)
     assert metrics["AEV"] == pytest.approx(5.0) and metrics["AEV_std"] == pytest.approx(5**0.5)
     with pytest.raises(ValueError):
         task_metrics([])
