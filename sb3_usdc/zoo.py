@@ -12,7 +12,25 @@ from typing import Any
 from sb3_usdc.dsac import DSAC
 from sb3_usdc.usdc import USDC
 
+
+class ZooUSDC(USDC):
+    """
+    :class:`~sb3_usdc.usdc.USDC` as registered in rl-zoo3: a model loaded through it also becomes the process-default
+    estimator of safety filters that have none. rl-zoo3's ``enjoy`` builds the (filtered) environment before it
+    loads the model and has no way to attach the model to the filter; ``train`` is unaffected (the callback does it).
+    """
+
+    @classmethod
+    def load(cls, *args: Any, **kwargs: Any) -> USDC:  # type: ignore[override]
+        from sb3_usdc.safety.wrapper import set_process_default_estimator
+
+        model = super().load(*args, **kwargs)
+        set_process_default_estimator(model.uncertainty_estimator())
+        return model
+
+
 ALGORITHMS = {"usdc": USDC, "dsac": DSAC}
+ZOO_ALGORITHMS = {"usdc": ZooUSDC, "dsac": DSAC}
 
 
 def sample_dsac_params(trial: Any, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
@@ -40,7 +58,7 @@ def register() -> None:
     """Add USDC and DSAC to whichever rl-zoo3 registries are already imported (idempotent)."""
     utils = sys.modules.get("rl_zoo3.utils")
     if utils is not None:
-        utils.ALGOS.update(ALGORITHMS)
+        utils.ALGOS.update(ZOO_ALGORITHMS)
     hyperparams_opt = sys.modules.get("rl_zoo3.hyperparams_opt")
     if hyperparams_opt is not None:
         hyperparams_opt.HYPERPARAMS_SAMPLER.update(usdc=sample_usdc_params, dsac=sample_dsac_params)

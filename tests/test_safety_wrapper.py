@@ -259,3 +259,30 @@ def test_filter_on_the_intersection_environment():
         if terminated or truncated:
             env.reset()
     assert stages & {"hard", "soft"}  # the filter had work to do
+
+
+def test_callback_sets_process_default_for_filters_without_estimator():
+    from sb3_usdc.safety.wrapper import _PROCESS_DEFAULT
+
+    class CheckEvalFilter(SafetyFilterCallback):
+        def _on_step(self) -> bool:
+            # an env the callback never saw (as rl-zoo3's evaluation env) still filters in usdc mode
+            eval_env = HOCBFSafetyFilter(SyntheticSceneEnv(), mode="usdc")
+            eval_env.reset(seed=0)
+            eval_env.step(np.zeros(2, dtype=np.float32))
+            self.checked = True
+            return super()._on_step()
+
+    model = USDC(
+        "MlpPolicy",
+        HOCBFSafetyFilter(SyntheticSceneEnv(), mode="usdc"),
+        n_critics=2,
+        n_quantiles=4,
+        learning_starts=5,
+        batch_size=8,
+        buffer_size=100,
+        policy_kwargs=dict(net_arch=[8]),
+    )
+    callback = CheckEvalFilter()
+    model.learn(10, callback=callback)
+    assert callback.checked and _PROCESS_DEFAULT["estimator"] is None

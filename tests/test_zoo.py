@@ -112,3 +112,21 @@ print((resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) // 1024)
     out = run(["-c", script], tmp_path)
     # 2M transitions of Pendulum with 5 masks each would be > 100 MB if the pages were touched
     assert int(out.strip().splitlines()[-1]) < 60
+
+
+@pytest.mark.skipif(not hook_installed(), reason="sb3_usdc_zoo.pth is installed by a regular (non-editable) pip install")
+def test_rl_zoo3_intersection_with_safety_filter_train_eval_enjoy(tmp_path):
+    # hyperparams/usdc.yml as shipped (filter via env_wrapper, callback), made tiny from the command line
+    logs = tmp_path / "logs"
+    tiny = ["learning_starts:20", "batch_size:8", "buffer_size:500", "n_critics:2", "n_quantiles:4", "policy:'MlpPolicy'",
+            "policy_kwargs:dict(net_arch=[16])"]  # fmt: skip
+    env_id = "sb3_usdc/Intersection-v0"
+    conf = str(ROOT / "hyperparams" / "usdc.yml")
+    train = ["-m", "rl_zoo3.train", "--algo", "usdc", "--env", env_id, "--conf-file", conf, "-f", str(logs), "-n", "60",
+             "--eval-freq", "40", "--eval-episodes", "1", "--seed", "0", "--hyperparams", *tiny]  # fmt: skip
+    run(train, tmp_path, timeout=600)
+    run_dir = logs / "usdc" / "sb3_usdc-Intersection-v0_1"
+    assert (run_dir / "evaluations.npz").exists()  # the evaluation env (same filter wrapper) ran
+    out = run(["-m", "rl_zoo3.enjoy", "--algo", "usdc", "--env", env_id, "-f", str(logs), "--exp-id", "1", "-n", "30",
+               "--no-render"], tmp_path)  # fmt: skip
+    assert "Traceback" not in out

@@ -8,7 +8,7 @@ import gymnasium as gym
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 
-from sb3_usdc.safety.wrapper import HOCBFSafetyFilter
+from sb3_usdc.safety.wrapper import HOCBFSafetyFilter, set_process_default_estimator
 
 
 def find_safety_filter(env: gym.Env) -> HOCBFSafetyFilter | None:
@@ -56,7 +56,9 @@ class SafetyFilterCallback(BaseCallback):
     """
     At training start, hands ``model.uncertainty_estimator()`` to every :class:`HOCBFSafetyFilter` of the
     training env (:func:`attach_model`): the live estimator for ``DummyVecEnv``, CPU copies for ``SubprocVecEnv``
-    that are refreshed every ``update_freq`` calls of ``env.step`` (the live one needs no refresh).
+    that are refreshed every ``update_freq`` calls of ``env.step`` (the live one needs no refresh). During
+    ``learn()`` the live estimator is also the process default for filters that have none, e.g. the evaluation env
+    of rl-zoo3's ``EvalCallback`` (a ``DummyVecEnv`` in the training process).
 
     :param update_freq: refresh period of the copies, in vectorised steps (0: never refresh)
     :param verbose: verbosity
@@ -73,6 +75,7 @@ class SafetyFilterCallback(BaseCallback):
 
     def _on_training_start(self) -> None:
         self.n_filters = attach_model(self.training_env, self.model)
+        set_process_default_estimator(self.model.uncertainty_estimator())
         self._shares_live = isinstance(_innermost_vec_env(self.training_env), DummyVecEnv)
         if self.verbose >= 1:
             print(f"SafetyFilterCallback: estimator attached to {self.n_filters} filter(s)")
@@ -82,3 +85,6 @@ class SafetyFilterCallback(BaseCallback):
             attach_model(self.training_env, self.model)
             self.n_refreshes += 1
         return True
+
+    def _on_training_end(self) -> None:
+        set_process_default_estimator(None)

@@ -20,6 +20,16 @@ class Estimator(Protocol):
     def evaluate(self, observation: Any, actions: np.ndarray) -> UncertaintyEstimate: ...
 
 
+# Estimator of the model being trained in this process, for filters that were given none (e.g. the evaluation env
+# that rl-zoo3's EvalCallback builds with the same wrapper): set by SafetyFilterCallback for the duration of learn().
+_PROCESS_DEFAULT: dict[str, Estimator | None] = {"estimator": None}
+
+
+def set_process_default_estimator(estimator: Estimator | None) -> None:
+    """Estimator used by every :class:`HOCBFSafetyFilter` of this process that has none of its own (None clears it)."""
+    _PROCESS_DEFAULT["estimator"] = estimator
+
+
 class HOCBFSafetyFilter(gym.ActionWrapper):
     """
     Filters the (normalised, ``[-1, 1]^2``) action ``u_RL`` through the TTCBF QP of E28 before the environment.
@@ -31,7 +41,9 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
       ``CVaR(s, u_RL) >= CVaR(s, u_CBF)`` is above ``p``, the percentile of sigma_JU in its running buffer, else
       ``u_CBF``. Needs an estimator (``estimator=`` or :meth:`set_safety_estimator`, which
       :class:`~sb3_usdc.safety.callbacks.SafetyFilterCallback` and
-      :func:`~sb3_usdc.safety.callbacks.attach_model` call); stepping without one raises ``RuntimeError``.
+      :func:`~sb3_usdc.safety.callbacks.attach_model` call); a filter without one uses the process default that
+      :class:`~sb3_usdc.safety.callbacks.SafetyFilterCallback` sets during ``learn()`` (so evaluation envs built
+      in the training process, as rl-zoo3's, work); stepping with neither raises ``RuntimeError``.
     * ``"direct"``: always ``u_CBF`` with the plain margin ``W(0) = Gamma * dt^3`` (the paper's Dir-CBF baseline).
     * ``"off"``: ``u_RL`` unchanged (the report is still written).
 
@@ -107,12 +119,13 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
         cvar_rl = None
         sigma_ju = 0.0
         if self.mode == "usdc":
-            if self.estimator is None:
+            estimator = self.estimator or _PROCESS_DEFAULT["estimator"]
+            if estimator is None:
                 raise RuntimeError(
                     "HOCBFSafetyFilter(mode='usdc') has no uncertainty estimator: train with SafetyFilterCallback, "
                     "call sb3_usdc.safety.attach_model(env, model) or set_safety_estimator(...) first"
                 )
-            estimate = self.estimator.evaluate(self._last_obs, u_rl[None].astype(np.float32))
+            estimate = estimator.evaluate(self._last_obs, u_rl[None].astype(np.float32))
             sigma_ju = float(estimate.sigma_ju[0])
             cvar_rl = np.asarray(estimate.cvar[0])
             report.update(sigma_ju=sigma_ju, p=float(estimate.ju_percentile[0]))
@@ -128,7 +141,7 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
         )  # fmt: skip
         executed = u_cbf if intervened else u_rl
         if cvar_rl is not None and intervened:
-            estimate_cbf = self.estimator.evaluate(self._last_obs, u_cbf[None].astype(np.float32))
+            estimate_cbf = estimator.evaluate(self._last_obs, u_cbf[None].astype(np.float32))
             share, use_rl = critic_vote(cvar_rl, np.asarray(estimate_cbf.cvar[0]), report["p"])
             report["vote_share"] = share
             executed = u_rl if use_rl else u_cbf
