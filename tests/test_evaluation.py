@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import gymnasium as gym
+import numpy as np
 import pytest
 
 from sb3_usdc import ENV_ID, USDC
@@ -116,3 +117,31 @@ def test_evaluate_command_writes_table(tiny_model, tmp_path):
         timeout=120,
     )
     assert "| LT | Dir-CBF |" in merged.stdout
+
+
+def test_baseline_arguments(tmp_path):
+    from sb3_usdc.baselines import zoo_arguments
+
+    args = zoo_arguments("pure-dsac", 3, 1000, ROOT / "hyperparams")
+    assert args[:2] == ["--algo", "dsac"] and args[-4:] == ["--seed", "3", "-n", "1000"]
+    assert args[args.index("--conf-file") + 1].endswith("pure_dsac.yml")
+    with pytest.raises(ValueError, match="direct"):
+        zoo_arguments("dir-cbf", 0, None, ROOT / "hyperparams")
+    with pytest.raises(ValueError, match="not found"):
+        zoo_arguments("usdc", 0, None, tmp_path)
+
+
+def test_learning_curves_from_monitor_files(tmp_path):
+    from sb3_usdc.plots import plot_learning_curves, read_monitor
+
+    for seed in range(2):
+        run = tmp_path / f"run{seed}"
+        run.mkdir()
+        lines = ['#{"t_start": 0, "env_id": "x"}', "r,l,t,arrived,crashed"]
+        lines += [f"{10.0 * i},{20 + i},{i},{i % 2 == 0},{i % 3 == 0 and i % 2 != 0}" for i in range(30)]
+        (run / "0.monitor.csv").write_text("\n".join(lines) + "\n")
+    data = read_monitor(tmp_path / "run0")
+    assert data["t_steps"][0] == 20 and data["success"].sum() == 15
+    assert np.all(data["success"] + data["collision"] + data["frozen"] == 1)
+    out = plot_learning_curves([tmp_path / "run0", tmp_path / "run1"], tmp_path / "curves.png", window=5)
+    assert out.exists() and out.stat().st_size > 1000
