@@ -48,33 +48,51 @@ def member_cvar(quantiles: th.Tensor, cvar_beta: float) -> th.Tensor:
     return quantiles @ cvar_weights(quantiles.shape[-1], cvar_beta, device=quantiles.device)
 
 
+# Elements of the (B, N, N_q, N_q') pairwise tensors handled at once per CPU thread: the temporaries of one chunk
+# stay in the cache, which makes the element-wise passes several times faster than over the whole tensor (see
+# benchmarks/RESULTS.md). Other devices get the whole batch at once.
+_CHUNK_ELEMENTS = 2**17
+
+
 class _PairwiseQuantileHuber(th.autograd.Function):
     """
     Fused forward/backward of the pairwise quantile-Huber loss per (sample, member).
 
     The forward pass already has everything the gradient needs, so it keeps only the (B, N, N_q) gradient
-    instead of the (B, N, N_q, N_q') intermediates autograd would store: about half the work of the
-    unfused loss on CPU (see ``benchmarks/update_speed.py``).
+    instead of the (B, N, N_q, N_q') intermediates autograd would store. It runs over chunks of the batch (see
+    ``_CHUNK_ELEMENTS``) with as few element-wise passes as possible: with ``g = clamp(delta, -kappa, kappa)``,
+    ``L_kappa(delta) / kappa = g (delta - g / 2) / kappa`` and ``|tau - 1{delta < 0}| g = tau g + (1 - 2 tau) min(g, 0)``
+    (no comparison or ``where``, which are slow on CPU).
     """
 
     @staticmethod
     def forward(ctx, current: th.Tensor, target: th.Tensor, taus: th.Tensor, kappa: float) -> th.Tensor:  # type: ignore[override]
-        # delta_ij = target_i - current_j (E3, E17): shape (B, N, N_q current, N_q' target)
-        delta = target.unsqueeze(-2) - current.unsqueeze(-1)
-        abs_delta = delta.abs()
-        clipped = abs_delta.clamp(max=kappa)
-        # Huber L_kappa (E6), divided by kappa (E5): clipped * (|d| - clipped / 2) / kappa
-        huber = clipped * (abs_delta - 0.5 * clipped) / kappa
-        # |tau_hat_j - 1{delta_ij < 0}| (E5)
-        weight = (taus.view(-1, 1) - (delta < 0).to(delta.dtype)).abs()
-        n_target = delta.shape[-1]
-        # (tau_{i+1} - tau_i) = 1 / N_q' over target quantiles i, sum over current quantiles j (E4, E18)
-        loss = (weight * huber).sum(dim=(-2, -1)) / n_target
-        if ctx.needs_input_grad[0]:
-            # d huber / d delta = clamp(delta, -kappa, kappa) / kappa, and d delta / d current = -1
-            grad = -(weight * delta.clamp(-kappa, kappa)).sum(dim=-1) / (kappa * n_target)
-            ctx.save_for_backward(grad)
-        return loss
+        batch_size, n_members, n_current = current.shape
+        n_target = target.shape[-1]
+        taus = taus.view(-1, 1)  # tau_hat_j of the current quantile j, broadcast over the target quantiles i
+        negative_weights = 1.0 - 2.0 * taus
+        loss = current.new_empty(batch_size, n_members)
+        grad = th.empty_like(current, memory_format=th.contiguous_format) if ctx.needs_input_grad[0] else None
+        rows = batch_size
+        if current.device.type == "cpu":
+            rows = max(1, _CHUNK_ELEMENTS * th.get_num_threads() // (n_members * n_current * n_target))
+        for start in range(0, batch_size, rows):
+            chunk = slice(start, start + rows)
+            # delta_ij = target_i - current_j (E3, E17): shape (rows, N, N_q current, N_q' target)
+            delta = target[chunk].unsqueeze(-2) - current[chunk].unsqueeze(-1)
+            clipped = delta.clamp(-kappa, kappa)
+            # |tau_hat_j - 1{delta_ij < 0}| * clipped (E5): the Huber gradient times its quantile weight
+            weighted = (clipped * taus).addcmul_(delta.clamp(-kappa, 0.0), negative_weights)
+            if grad is not None:
+                # d huber / d delta = clipped / kappa, d delta / d current = -1 (scaled below)
+                grad[chunk] = weighted.sum(dim=-1)
+            # weight * Huber L_kappa (E5-E6), times kappa: weighted * (delta - clipped / 2), summed over j and i (E4, E18)
+            loss[chunk] = delta.sub_(clipped, alpha=0.5).mul_(weighted).sum(dim=(-2, -1))
+        # (tau_{i+1} - tau_i) = 1 / N_q' over target quantiles i; E5 divides the Huber loss by kappa
+        scale = kappa * n_target
+        if grad is not None:
+            ctx.save_for_backward(grad.div_(-scale))
+        return loss.div_(scale)
 
     @staticmethod
     def backward(ctx, grad_output: th.Tensor):  # type: ignore[override]
@@ -94,9 +112,10 @@ def pairwise_quantile_huber(current: th.Tensor, target: th.Tensor, kappa: float 
     """
     if current.ndim != 3 or target.ndim != 3:
         raise ValueError(f"current and target quantiles must be 3-D (B, N, N_q), got {current.shape} and {target.shape}")
+    if target.shape[0] != current.shape[0] or target.shape[1] not in (1, current.shape[1]):
+        raise ValueError(f"target quantiles {target.shape} do not match current quantiles {current.shape}")
     taus = quantile_midpoints(current.shape[-1], device=current.device).to(current.dtype)
-    target = target.detach().expand(current.shape[0], current.shape[1], target.shape[-1])
-    return _PairwiseQuantileHuber.apply(current, target, taus, float(kappa))
+    return _PairwiseQuantileHuber.apply(current, target.detach(), taus, float(kappa))
 
 
 def masked_quantile_huber_loss(
