@@ -81,9 +81,14 @@ def percentiles(samples: list[tuple[float, float]]) -> str:
 
 
 def qp_latency(scenes: list[Scene], u_rl: np.ndarray) -> dict[str, list[tuple[float, float]]]:
-    """Time of one hard-QP solve per back-end on every scene where the rows bind, split by feasibility."""
+    """
+    Time of one hard-QP solve per back-end on every scene where the rows bind, split by feasibility, and of one
+    soft solve (the ladder's next stage: steering of ``u_RL``, ``a_min <= a <= a_RL``) where the hard QP is
+    infeasible.
+    """
     reference = SafetyFilter()
-    backends = {name: SafetyFilter(backend=name).backend for name in ("fast", "cvxpy")}
+    filters = {name: SafetyFilter(backend=name) for name in ("fast", "cvxpy")}
+    backends = {name: flt.backend for name, flt in filters.items()}
     times: dict[str, list[tuple[float, float]]] = {}
     for scene in scenes:
         low, high = reference.qp_box(scene)
@@ -100,6 +105,12 @@ def qp_latency(scenes: list[Scene], u_rl: np.ndarray) -> dict[str, list[tuple[fl
             status = backend.solve(matrix, rhs, low, high, target).status  # warm-up (cvxpy builds its problem once)
             key = f"{name}, {'feasible' if status in ('optimal', 'inaccurate') else 'infeasible'}"
             times.setdefault(key, []).append(timed(partial(backend.solve, matrix, rhs, low, high, target)))
+        if backends["fast"].solve(matrix, rhs, low, high, target).status == "infeasible":
+            soft_low = np.array([low[0], target[1]])
+            for name, flt in filters.items():
+                solve = partial(flt.soft_backend.solve_soft, matrix, rhs, soft_low, target, target)
+                solve()
+                times.setdefault(f"{name}, soft stage", []).append(timed(solve))
     return times
 
 
@@ -135,11 +146,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=300, help="scenes / env steps per measurement")
     parser.add_argument("--no-env", action="store_true", help="synthetic scenes only")
-    parser.add_argument("--torch-threads", type=int, default=1, help="torch threads for the critic calls of mode usdc")
+    parser.add_argument(
+        "--torch-threads", type=int, default=2, help="torch threads of the process (the filter's critic calls use one)"
+    )
     args = parser.parse_args()
     import torch as th
 
-    th.set_num_threads(args.torch_threads)  # batch-1 critic calls: extra threads only add synchronisation
+    th.set_num_threads(args.torch_threads)  # as a training process would; the wrapper scopes its critic calls to 1
     u_rl = np.array([3.0, 0.0])  # full throttle, straight: the filter has work to do
 
     sources = {"synthetic": synthetic_scenes(args.steps)}
@@ -151,7 +164,8 @@ def main() -> None:
     print("| scenes | what | n | p50 (us) | p99 (us) | mean CPU (us) |\n|---|---|---|---|---|---|")
     for source, scenes in sources.items():
         for name, samples in qp_latency(scenes, u_rl).items():
-            print(f"| {source} | one hard QP, {name} | {len(samples)} | {percentiles(samples)} |")
+            kind = "one soft QP" if name.endswith("soft stage") else "one hard QP"
+            print(f"| {source} | {kind}, {name.removesuffix(', soft stage')} | {len(samples)} | {percentiles(samples)} |")
         for backend in ("fast", "cvxpy"):
             samples, stages = filter_latency(scenes, u_rl, backend)
             print(f"| {source} | filter step (rows + ladder), {backend} | {len(samples)} | {percentiles(samples)} |")

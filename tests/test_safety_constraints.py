@@ -7,6 +7,7 @@ from sb3_usdc.safety.constraints import (
     BarrierPairs,
     barrier_derivatives,
     barrier_values,
+    boundary_normals,
     linearize_rows,
     normalize_rows,
     select_pairs,
@@ -223,3 +224,15 @@ def test_road_model_flags_only_boundary_pairs():
     assert not select_pairs(scene, 1, 2, road_model="point").half_plane.any()
     with pytest.raises(ValueError, match="road model"):
         select_pairs(scene, 1, 2, road_model="line")
+
+
+def test_boundary_normals_are_unit_with_duplicated_points():
+    """A kerb end reported twice with rounding noise (as the intersection does) must not become its own neighbour."""
+    points = np.array([[8.0, -14.0], [8.0, -14.0 + 1e-15], [8.0, -12.3], [14.0, -8.0]])
+    centers = np.array([[5.9, -11.0], [5.57, -12.63], [5.24, -14.27]])
+    to_circles = centers[:, None, :] - points[None, :, :]
+    normals = boundary_normals(points, to_circles, np.linalg.norm(to_circles, axis=-1))
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0)
+    np.testing.assert_allclose(normals[:3], [[-1.0, 0.0]] * 3, atol=1e-12)  # the kerb x = 8 through its two points
+    scene = make_scene(ego_state=np.array([5.0, -8.0, 14.0, -1.77]), boundary_points=points)
+    assert np.min(barrier_values(scene.ego_state, select_pairs(scene, 0, 8))) > 0.0  # no phantom overlap

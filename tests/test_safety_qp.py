@@ -7,7 +7,7 @@ import pytest
 
 from sb3_usdc.safety.constraints import normalize_rows, row_violation
 from sb3_usdc.safety.filter import SafetyFilter
-from sb3_usdc.safety.qp import CvxpyQP, ExactQP, QPSolution, make_backend
+from sb3_usdc.safety.qp import CvxpyQP, ExactQP, ExactSoftQP, QPSolution, make_backend
 from sb3_usdc.safety.scene import Scene
 
 LOW = np.array([-5.0, -1.0])
@@ -173,10 +173,49 @@ def test_hard_failure_falls_to_soft_when_only_the_hard_backend_fails():
     assert result.stage == "soft" and [s.split(":")[0] for s in result.statuses] == ["hard", "relaxed", "soft"]
 
 
-def test_emergency_action_prefers_the_least_violating_steering():
-    matrix, rhs, _ = normalize_rows(np.array([[0.0, 1.0]]), np.array([0.5]))  # wants tan(delta) >= 0.5
-    u = SafetyFilter.emergency_action(matrix, rhs, LOW, HIGH)
-    assert u[0] == -5.0 and u[1] >= 0.5
+def test_filter_steering_is_limited_by_lateral_acceleration_unless_u_rl_steers_more():
+    flt = SafetyFilter(max_lateral_acceleration=4.0)
+    low, high = flt.steering_limits(LOW, HIGH, np.array([0.0, 0.5]), speed=10.0, wheelbase=2.5)
+    np.testing.assert_allclose([low[1], high[1]], [-0.1, 0.5])  # 4 * 2.5 / 10^2 = 0.1, and u_RL's own 0.5
+    low, high = flt.steering_limits(LOW, HIGH, np.array([0.0, 0.0]), speed=1.0, wheelbase=2.5)
+    np.testing.assert_allclose([low[1], high[1]], [-1.0, 1.0])  # slow: the whole box
+    unlimited = SafetyFilter(max_lateral_acceleration=None).steering_limits(LOW, HIGH, np.zeros(2), 10.0, 2.5)
+    np.testing.assert_allclose(unlimited, (LOW, HIGH))
+
+
+def test_soft_stage_brakes_for_the_car_ahead_whatever_the_car_behind_wants():
+    """Infeasible both ways (a car ahead wants a <= -10, one closing from behind a >= 5): brake, do not trade."""
+    flt = SafetyFilter()
+    matrix, rhs, norms = normalize_rows(np.array([[-1.0, 0.0], [1.0, 0.0]]), np.array([10.0, 5.0]))
+    u, stage, _, violation, _ = flt._ladder(matrix, rhs, norms, LOW, HIGH, np.array([2.0, 0.3]), 0.0, 0.0, [])
+    assert stage == "soft"
+    np.testing.assert_allclose(u, [-5.0, 0.3], atol=1e-6)
+    assert violation == pytest.approx(10.0)  # the rear row is still reported
+
+
+def test_emergency_action_brakes_fully_with_the_rl_steering():
+    u = SafetyFilter.emergency_action(LOW, np.array([2.0, 0.4]))
+    np.testing.assert_array_equal(u, [-5.0, 0.4])
+
+
+def test_exact_soft_stage_agrees_with_cvxpy_on_random_problems():
+    """The fast back-end's one-variable soft solver is exact: same optimum as cvxpy + Clarabel (tight tolerances)."""
+    rng = np.random.default_rng(1)
+    tight = dict(tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10, tol_ktratio=1e-8)
+    fast, reference = ExactSoftQP(soft_penalty=100.0), CvxpyQP(n_rows=30, soft_penalty=100.0, solver_options=tight)
+    for _ in range(300):
+        n_rows = int(rng.integers(1, 31))
+        matrix, rhs, _ = normalize_rows(rng.normal(size=(n_rows, 2)), rng.normal(0.0, 2.0, size=n_rows))
+        steering = rng.uniform(LOW[1], HIGH[1])
+        low, high = np.array([LOW[0], steering]), np.array([HIGH[0], steering])
+        u_ref = np.array([rng.uniform(LOW[0] - 2.0, HIGH[0] + 2.0), steering])
+        a, b = fast.solve_soft(matrix, rhs, low, high, u_ref), reference.solve_soft(matrix, rhs, low, high, u_ref)
+        assert a.status == "optimal" and b.status in ("optimal", "inaccurate"), (a, b)
+        objective = [0.5 * np.sum((u - u_ref) ** 2) + 100.0 * np.sum(np.maximum(rhs - matrix @ u, 0.0)) for u in (a.u, b.u)]
+        assert objective[0] <= objective[1] + 1e-7 * (1.0 + abs(objective[1]))
+        np.testing.assert_allclose(a.u, b.u, atol=1e-5)
+    with pytest.raises(ValueError, match="fixed steering"):
+        fast.solve_soft(matrix, rhs, LOW, HIGH, u_ref)
 
 
 def test_filter_rejects_bad_configuration():
@@ -190,6 +229,7 @@ def test_filter_rejects_bad_configuration():
         (dict(n_obstacles=-1), "n_obstacles"),
         (dict(n_obstacles=0, n_boundary=0), "n_obstacles"),
         (dict(n_linearizations=0), "n_linearizations"),
+        (dict(max_lateral_acceleration=0.0), "max_lateral_acceleration"),
     ]:
         with pytest.raises(ValueError, match=match):
             SafetyFilter(**kwargs)
@@ -199,7 +239,8 @@ def test_soft_stage_stays_well_scaled_with_unreachable_rows():
     """A row no action in the box can meet (e.g. a stopped ego already overlapping) must not break the soft solve."""
     flt = SafetyFilter()
     matrix, rhs, norms = normalize_rows(np.array([[1.0, 0.0], [0.0, 1.0]]), np.array([1e6, 0.5]))
-    u, stage, _, violation, _ = flt._ladder(matrix, rhs, norms, LOW, HIGH, np.zeros(2), 0.0, 0.0, statuses := [])
+    target = np.array([2.0, 0.0])
+    u, stage, _, violation, _ = flt._ladder(matrix, rhs, norms, LOW, HIGH, target, 0.0, 0.0, statuses := [])
     assert stage == "soft", statuses
-    np.testing.assert_allclose(u, [3.0, 0.5], atol=1e-5)
-    assert violation == pytest.approx(1e6 - 3.0)
+    np.testing.assert_allclose(u, target, atol=1e-5)  # never above the acceleration of u_RL, its steering kept
+    assert violation == pytest.approx(1e6 - 2.0)

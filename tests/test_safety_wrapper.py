@@ -286,3 +286,50 @@ def test_callback_sets_process_default_for_filters_without_estimator():
     callback = CheckEvalFilter()
     model.learn(10, callback=callback)
     assert callback.checked and _PROCESS_DEFAULT["estimator"] is None
+
+
+def test_direct_mode_drives_straight_through_the_empty_intersection():
+    """
+    Regression (the env developer's report): at 14 m/s in the box, the kerb arc ahead makes the TTCBF infeasible;
+    the soft stage used to answer with full lock (``cbf_action ~ [0.26, -1]``) and turn the ego into the west arm.
+    It now only brakes, keeps the policy's steering, and the ego crosses the box on its lane.
+    """
+    from sb3_usdc.envs import ENV_ID, register_envs
+
+    register_envs()
+    config = {"task": "straight", "initial_vehicle_count": 0, "spawn_probability": 0}
+    env = HOCBFSafetyFilter(gym.make(ENV_ID, config=config), mode="direct")
+    env.reset(seed=2)
+    stages = set()
+    for _ in range(32):  # from 40 m before the box to 20 m beyond it
+        _, _, terminated, _, info = env.step(np.array([0.6, 0.0], dtype=np.float32))
+        report = info["safety"]
+        stages.add(report["stage"])
+        assert not terminated
+        if report["stage"] in ("soft", "emergency"):
+            assert report["cbf_action"][1] == 0.0 and report["cbf_action"][0] <= 0.6 + 1e-6
+        assert abs(report["cbf_action"][1]) < 0.25  # never more than the lateral-acceleration limit allows
+    assert "soft" in stages  # the infeasible step of the report is still there, and handled by braking
+    x, y, _, heading = env.unwrapped.scene().ego_state
+    assert y < -20.0 and 0.0 < x < 8.0 and abs(heading + np.pi / 2) < 0.2  # beyond the box, on the outgoing lanes
+
+
+def test_critic_calls_run_on_one_torch_thread_and_restore_the_setting():
+    import torch as th
+
+    class ThreadRecorder(FakeEstimator):
+        def evaluate(self, observation, actions):
+            self.threads = [*getattr(self, "threads", []), th.get_num_threads()]
+            return super().evaluate(observation, actions)
+
+    previous = th.get_num_threads()
+    th.set_num_threads(2)
+    try:
+        estimator = ThreadRecorder(FULL_THROTTLE, [0.0, 0.0], [1.0, 1.0])
+        env = HOCBFSafetyFilter(close_env(), mode="usdc", estimator=estimator)
+        env.reset(seed=0)
+        env.step(FULL_THROTTLE)
+        assert estimator.threads == [1, 1]  # u_RL, then u_CBF for the vote
+        assert th.get_num_threads() == 2
+    finally:
+        th.set_num_threads(previous)

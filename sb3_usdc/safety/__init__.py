@@ -2,14 +2,14 @@
 
 from sb3_usdc.safety.callbacks import SafetyFilterCallback, attach_model, find_safety_filter
 from sb3_usdc.safety.filter import FilterResult, SafetyFilter, critic_vote, uncertainty_margin
-from sb3_usdc.safety.qp import ClarabelSoftQP, CvxpyQP, ExactQP
+from sb3_usdc.safety.qp import CvxpyQP, ExactQP, ExactSoftQP
 from sb3_usdc.safety.scene import Scene
 from sb3_usdc.safety.wrapper import HOCBFSafetyFilter
 
 __all__ = [
-    "ClarabelSoftQP",
     "CvxpyQP",
     "ExactQP",
+    "ExactSoftQP",
     "FilterResult",
     "HOCBFSafetyFilter",
     "SafetyFilter",

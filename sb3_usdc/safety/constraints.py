@@ -113,7 +113,7 @@ def select_pairs(
     bnd_circle, bnd_idx = np.divmod(chosen_bnd, max(len(bnd), 1))
     normals = np.zeros((len(obs_idx) + len(bnd_idx), 2))
     if road_model == "half_plane" and len(bnd_idx):
-        normals[len(obs_idx) :] = boundary_normals(bnd_vec, bnd_dist)[bnd_idx]
+        normals[len(obs_idx) :] = boundary_normals(bnd, bnd_vec, bnd_dist)[bnd_idx]
 
     velocities = scene.obstacle_velocities[obs_idx] if constant_velocity else np.zeros((len(obs_idx), 2))
     return BarrierPairs(
@@ -126,23 +126,44 @@ def select_pairs(
     )
 
 
-def boundary_normals(to_circles: np.ndarray, distances: np.ndarray) -> np.ndarray:
+def boundary_normals(
+    points: np.ndarray,
+    to_circles: np.ndarray,
+    distances: np.ndarray,
+    neighbour_radius: float = 5.0,
+    duplicate_radius: float = 1e-3,
+) -> np.ndarray:
     """
-    Unit normal ``nu`` of the half-plane of each boundary point: the direction from the point to its nearest ego
-    circle centre.
+    Unit normal of the road boundary at each boundary point, pointing to the ego.
 
-    A boundary point is the closest point of its kerb element (a segment or an arc of a convex kerb disc) to some
-    ego circle, normally the nearest one. The line through it perpendicular to that direction is then a separating
-    line of the whole element: the element lies on the far side, so keeping the circle on the near side is safe
-    (for a straight kerb it is the kerb line itself). The normal never depends on other points, so duplicated or
-    near-coincident points (a segment end shared by the closest points of several circles) cannot degrade it.
+    The boundary direction at a point is taken from its nearest other boundary point within ``neighbour_radius``
+    (the closest kerb points of the three ego circles lie on the same kerb; sampled edges are dense); a point
+    without a neighbour gets the direction to its nearest ego circle. Points closer than ``duplicate_radius`` are
+    the same point (e.g. a kerb end that is the closest point of several circles, reported twice with rounding
+    differences that ``np.unique`` keeps apart): as a "neighbour" its zero-length chord gave a normal of length
+    ~1e-3, so ``h = -R^2`` (an overlap that is not there), an infeasible QP and a soft stage at full lock.
 
+    :param points: boundary points, shape (B, 2)
     :param to_circles: ``c_i - p_b``, shape (3, B, 2)
     :param distances: ``|c_i - p_b|``, shape (3, B)
+    :param neighbour_radius: largest distance to the neighbour that defines the direction (m)
+    :param duplicate_radius: points closer than this are one point, never a neighbour (m)
     :return: shape (B, 2)
     """
-    towards_ego = to_circles[np.argmin(distances, axis=0), np.arange(distances.shape[1])]  # (B, 2)
-    return towards_ego / np.maximum(np.linalg.norm(towards_ego, axis=1, keepdims=True), 1e-12)
+    n_points = len(points)
+    towards_ego = to_circles[np.argmin(distances, axis=0), np.arange(n_points)]  # (B, 2)
+    normals = towards_ego / np.maximum(np.linalg.norm(towards_ego, axis=1, keepdims=True), 1e-12)
+    if n_points < 2:
+        return normals
+    gaps = np.linalg.norm(points[:, None, :] - points[None, :, :], axis=-1)
+    gaps[gaps < duplicate_radius] = np.inf  # the point itself and its duplicates
+    neighbour = np.argmin(gaps, axis=1)
+    has_neighbour = gaps[np.arange(n_points), neighbour] <= neighbour_radius
+    tangent = points[neighbour] - points
+    perpendicular = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
+    perpendicular /= np.maximum(np.linalg.norm(perpendicular, axis=1, keepdims=True), 1e-12)
+    perpendicular *= np.where(np.einsum("ki,ki->k", perpendicular, towards_ego) < 0.0, -1.0, 1.0)[:, None]
+    return np.where(has_neighbour[:, None], perpendicular, normals)
 
 
 def _relative(state: np.ndarray, pairs: BarrierPairs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

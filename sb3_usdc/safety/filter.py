@@ -10,13 +10,14 @@ returned because a solve failed):
    row: no solve.
 2. ``"hard"``: the QP with the full margin ``W(sigma_JU)``.
 3. ``"relaxed"``: the QP with the plain TTCBF margin ``W(0) = Gamma * dt^3`` (skipped when ``W(sigma_JU) = W(0)``).
-4. ``"soft"``: ``min 1/2 |u - u_RL|^2 + rho * sum(s)`` with an L1 slack ``s >= 0`` on every normalised row
-   (margin ``W(0)``), box hard; solved by Clarabel for either back-end (this QP has ``2 + rows`` variables:
-   through cvxpy for ``"cvxpy"``, directly for ``"fast"``). The solution is accepted only if its soft objective
-   is no worse than that of the clipped ``u_RL`` and of the emergency action (a certificate against solvers
-   that report success with a wrong point).
-5. ``"emergency"``: full braking ``a_lon = a_min`` with the steering (from a grid over the box) that minimises the
-   largest row violation. Pure numpy, it cannot fail.
+4. ``"soft"``: no input meets every row, so only slow down: ``min 1/2 |u - u_RL|^2 + rho * sum(s)`` with an L1
+   slack ``s >= 0`` on every normalised row that braking does not make worse (``A_i0 <= 0``; margin ``W(0)``),
+   the acceleration between ``a_min`` and that of ``u_RL`` and the steering fixed at that of ``u_RL``; solved
+   exactly in one variable for ``"fast"`` (:class:`~sb3_usdc.safety.qp.ExactSoftQP`), by the cvxpy problem
+   (Clarabel) for ``"cvxpy"``. The solution is accepted only if its soft objective is no worse than that of the
+   clipped ``u_RL`` and of the emergency action (a certificate against solvers that report success with a wrong
+   point).
+5. ``"emergency"``: full braking ``a_lon = a_min`` with the steering of ``u_RL``. Pure numpy, it cannot fail.
 
 A solution is accepted when its status is ``"optimal"`` or ``"inaccurate"``, it is finite, inside the box (to
 ``tol``) and, for the hard stages, violates no row by more than ``tol``.
@@ -37,7 +38,7 @@ from sb3_usdc.safety.constraints import (
     select_pairs,
     ttcbf_values,
 )
-from sb3_usdc.safety.qp import BACKENDS, ClarabelSoftQP, CvxpyQP, QPSolution, make_backend
+from sb3_usdc.safety.qp import BACKENDS, CvxpyQP, ExactSoftQP, QPSolution, make_backend
 from sb3_usdc.safety.scene import Scene
 
 MARGIN_FORMS = ("multiplicative", "additive")
@@ -122,6 +123,8 @@ class SafetyFilter:
     :param n_linearizations: linearisations of the offset-circle rows per step: 1 expands around the clipped
         ``u_RL``; each further one re-expands around the previous solution and solves again
     :param soft_penalty: ``rho`` of the soft stage
+    :param max_lateral_acceleration: largest lateral acceleration ``v^2 tan(delta) / L`` (m/s^2) of the filter's own
+        steering (:meth:`steering_limits`); the steering of ``u_RL`` is always allowed; None: the whole box
     :param tol: acceptance tolerance on normalised rows and on the box
     """
 
@@ -138,6 +141,7 @@ class SafetyFilter:
         backend: str = "fast",
         n_linearizations: int = 1,
         soft_penalty: float = 100.0,
+        max_lateral_acceleration: float | None = 4.0,
         tol: float = 1e-6,
     ):
         if backend not in BACKENDS:
@@ -150,6 +154,8 @@ class SafetyFilter:
             raise ValueError(f"n_obstacles and n_boundary must be >= 0 and not both 0, got {n_obstacles}, {n_boundary}")
         if not 0.0 < decay <= 1.0:
             raise ValueError(f"decay (lambda) must be in (0, 1], got {decay}")
+        if max_lateral_acceleration is not None and not max_lateral_acceleration > 0.0:
+            raise ValueError(f"max_lateral_acceleration must be > 0 or None, got {max_lateral_acceleration}")
         for name, value in (("gamma", gamma), ("margin_gain", margin_gain), ("soft_penalty", soft_penalty), ("tol", tol)):
             if value < 0 or not np.isfinite(value):
                 raise ValueError(f"{name} must be finite and >= 0, got {value}")
@@ -167,10 +173,11 @@ class SafetyFilter:
         self.n_linearizations = n_linearizations
         self.n_rows = 3 * n_obstacles + n_boundary
         self.soft_penalty = soft_penalty
+        self.max_lateral_acceleration = max_lateral_acceleration
         self.tol = tol
         self.backend = make_backend(backend, self.n_rows, soft_penalty)
-        # the soft stage needs a slack QP: the cvxpy problem for the reference back-end, Clarabel directly otherwise
-        self.soft_backend = self.backend if isinstance(self.backend, CvxpyQP) else ClarabelSoftQP(soft_penalty)
+        # the soft stage: the cvxpy problem for the reference back-end, the exact one-variable solver otherwise
+        self.soft_backend = self.backend if isinstance(self.backend, CvxpyQP) else ExactSoftQP(soft_penalty)
 
     def margin(self, dt: float, sigma_ju: float) -> float:
         """``W(sigma_JU)`` for this filter's settings."""
@@ -184,6 +191,31 @@ class SafetyFilter:
         return (
             np.array([scene.action_low[0], np.tan(scene.action_low[1])]),
             np.array([scene.action_high[0], np.tan(scene.action_high[1])]),
+        )
+
+    def steering_limits(
+        self, low: np.ndarray, high: np.ndarray, target: np.ndarray, speed: float, wheelbase: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """
+        The QP box with the filter's own steering bounded by ``max_lateral_acceleration``.
+
+        The filter may steer up to ``|tan(delta)| <= a_lat L / v^2`` (E23's yaw rate ``v tan(delta) / L`` times
+        ``v``), or up to the steering of ``u_RL`` where that is larger: it never steers harder than the policy
+        asked unless the lateral acceleration stays within the limit. The kinematic bicycle (and its TTCBF rows)
+        would otherwise offer full lock at 14 m/s (70 m/s^2), which a one-step condition happily uses.
+
+        :param low: box ``[a_min, tan(delta_min)]``
+        :param high: box ``[a_max, tan(delta_max)]``
+        :param target: the clipped ``u_RL`` in QP units
+        :param speed: ``v`` (m/s)
+        :param wheelbase: ``L`` (m)
+        """
+        if self.max_lateral_acceleration is None:
+            return low, high
+        limit = self.max_lateral_acceleration * wheelbase / max(speed**2, 1e-9)
+        return (
+            np.array([low[0], max(low[1], min(target[1], -limit))]),
+            np.array([high[0], min(high[1], max(target[1], limit))]),
         )
 
     def solve(self, scene: Scene, u_rl: np.ndarray, sigma_ju: float = 0.0) -> FilterResult:
@@ -203,6 +235,7 @@ class SafetyFilter:
             return FilterResult(self._physical(target), "none", 0.0, float("inf"), 0.0, w_full, 0, float("inf"), [])
         min_h = float(np.min(barrier_values(scene.ego_state, pairs)))
         state, wheelbase, dt = scene.ego_state, scene.wheelbase, scene.dt
+        low, high = self.steering_limits(low, high, target, state[2], wheelbase)
         matrix, rhs = linearize_rows(state, pairs, target, wheelbase, dt, self.decay)
         residual = float(np.min(matrix @ target - rhs)) - w_full
         if residual >= 0.0:
@@ -271,19 +304,29 @@ class SafetyFilter:
                 u = np.clip(solution.u, low, high)
                 return u, stage, margin, row_violation(matrix, b, u), spent
         plain = rhs + w_plain / norms
-        # rows violated (or satisfied) everywhere in the box only add a constant to the soft objective beyond these
+        # no input meets every row: only slow down. The soft problem keeps the steering of u_RL and trades braking
+        # (a_min <= a <= a_RL) against the L1 violation of the rows that braking does not make worse (A_i0 <= 0:
+        # obstacles ahead, kerbs). Free steering would buy the violation back with full lock (its weight in the
+        # rows grows with v^2) and throw the ego off its path at speed; the rows of a vehicle closing in from behind
+        # (up to 9, more than those of the one ahead) would veto the braking or push the ego on into the box: that
+        # vehicle has to keep its distance (its rows are still reported in max_violation)
+        soft_low, soft_high = np.array([low[0], target[1]]), target.copy()
+        ahead = matrix[:, 0] <= 0.0
+        soft_matrix, soft_rhs = matrix[ahead], plain[ahead]
+        # rows violated (or satisfied) everywhere in that box only add a constant to the soft objective beyond these
         # bounds: clipping b there leaves the optimum unchanged and keeps the solver's data well scaled
-        reach_low = np.sum(np.minimum(matrix * low, matrix * high), axis=1)
-        reach_high = np.sum(np.maximum(matrix * low, matrix * high), axis=1)
-        solution = self.soft_backend.solve_soft(matrix, np.clip(plain, reach_low - 1.0, reach_high + 1.0), low, high, target)
+        reach_low = np.sum(np.minimum(soft_matrix * soft_low, soft_matrix * soft_high), axis=1)
+        reach_high = np.sum(np.maximum(soft_matrix * soft_low, soft_matrix * soft_high), axis=1)
+        clipped = np.clip(soft_rhs, reach_low - 1.0, reach_high + 1.0)
+        solution = self.soft_backend.solve_soft(soft_matrix, clipped, soft_low, soft_high, target)
         spent += solution.solve_time
         statuses.append(f"soft:{solution.raw_status}")
-        emergency = self.emergency_action(matrix, plain, low, high)
-        if self._accept(solution, np.zeros((0, 2)), np.zeros(0), low, high):
-            u = np.clip(solution.u, low, high)
+        emergency = self.emergency_action(low, target)
+        if self._accept(solution, np.zeros((0, 2)), np.zeros(0), soft_low, soft_high):
+            u = np.clip(solution.u, soft_low, soft_high)
             # certificate: the soft optimum cannot be worse than the two points we know (clipped u_RL, braking)
-            best_known = min(self._soft_objective(matrix, plain, target, c) for c in (target, emergency))
-            if self._soft_objective(matrix, plain, target, u) <= best_known + 1e-6 * (1.0 + abs(best_known)):
+            best_known = min(self._soft_objective(soft_matrix, soft_rhs, target, c) for c in (target, emergency))
+            if self._soft_objective(soft_matrix, soft_rhs, target, u) <= best_known + 1e-6 * (1.0 + abs(best_known)):
                 return u, "soft", w_plain, row_violation(matrix, plain, u), spent
             statuses.append("soft:rejected")
         return emergency, "emergency", w_plain, row_violation(matrix, plain, emergency), spent
@@ -293,14 +336,9 @@ class SafetyFilter:
         return float(0.5 * np.sum((u - target) ** 2) + self.soft_penalty * np.sum(np.maximum(rhs - matrix @ u, 0.0)))
 
     @staticmethod
-    def emergency_action(
-        matrix: np.ndarray, rhs: np.ndarray, low: np.ndarray, high: np.ndarray, n_grid: int = 21
-    ) -> np.ndarray:
-        """Full braking with the grid steering (including straight ahead, if in the box) of least row violation."""
-        steering = np.unique(np.clip(np.append(np.linspace(low[1], high[1], n_grid), 0.0), low[1], high[1]))
-        candidates = np.stack([np.full_like(steering, low[0]), steering], axis=1)
-        worst = np.max(rhs[None, :] - candidates @ matrix.T, axis=1) if len(rhs) else np.zeros(len(steering))
-        return candidates[int(np.argmin(worst))]
+    def emergency_action(low: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """Full braking with the (clipped) steering of ``u_RL``."""
+        return np.array([low[0], target[1]])
 
     def __repr__(self) -> str:
         return (

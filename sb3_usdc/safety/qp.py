@@ -7,7 +7,8 @@
 * :class:`CvxpyQP` (``"cvxpy"``, the reference): a cvxpy problem built once, lazily, with ``Parameter``s (one
   (rows, 2) matrix parameter) and solved by Clarabel with ``warm_start=False``. It also holds the soft problem of
   the infeasibility ladder (an L1 slack on every row, the box kept hard).
-* :class:`ClarabelSoftQP`: the same soft problem passed to Clarabel directly (the fast back-end's soft stage).
+* :class:`ExactSoftQP`: the soft problem with the steering fixed, solved exactly in one variable (the fast
+  back-end's soft stage).
 
 Every solve returns a :class:`QPSolution` whose ``status`` is one of ``"optimal"``, ``"inaccurate"`` (the solver
 reported a solution of reduced accuracy), ``"infeasible"`` or ``"failed"``; callers re-check ``u`` themselves.
@@ -204,18 +205,16 @@ class CvxpyQP:
         return self._run("soft", matrix, rhs, low, high, u_ref)
 
 
-_CLARABEL_STATUS = {
-    "Solved": "optimal",
-    "AlmostSolved": "inaccurate",
-    "PrimalInfeasible": "infeasible",
-    "AlmostPrimalInfeasible": "infeasible",
-}
-
-
-class ClarabelSoftQP:
+class ExactSoftQP:
     """
-    The soft problem of the ladder (``min 1/2 |u - u_ref|^2 + rho * sum(s)``, ``A u + s >= b``, ``s >= 0``, box)
-    handed to Clarabel directly, without cvxpy's canonicalisation (about 10x faster); used with the fast back-end.
+    The soft problem of the ladder with the steering fixed (``lo[1] == hi[1]``), solved exactly: one variable.
+
+    ``min_a 1/2 (a - a_ref)^2 + rho * sum_i max(0, c_i - k_i a)`` over ``lo[0] <= a <= hi[0]``, with
+    ``k_i = A_i0`` and ``c_i = b_i - A_i1 tan(delta)``, is convex and piecewise quadratic between the kinks
+    ``a = c_i / k_i``. On each piece the set of violated rows is fixed and the minimiser is the stationary point
+    ``a_ref + rho * sum_violated k_i`` clipped to the piece; the best of these (and of the kinks and box ends) is
+    the optimum. Numpy only, ~0.1 ms for 26 rows (Clarabel on the two-variable problem: ~0.8 ms); used by the
+    fast back-end.
 
     :param soft_penalty: weight ``rho`` of the L1 slack
     """
@@ -226,38 +225,24 @@ class ClarabelSoftQP:
     def solve_soft(
         self, matrix: np.ndarray, rhs: np.ndarray, low: np.ndarray, high: np.ndarray, u_ref: np.ndarray
     ) -> QPSolution:
-        """Solve the soft problem (same arguments as :meth:`ExactQP.solve`)."""
-        import clarabel
-        from scipy import sparse
-
+        """Solve the soft problem (same arguments as :meth:`ExactQP.solve`; the steering box must be one point)."""
         start = time.perf_counter()
-        m = len(rhs)
-        eye_m, eye_2 = np.eye(m), np.eye(2)
-        # variables x = [u, s]; Clarabel's form A x + z = b, z >= 0
-        a = np.block(
-            [
-                [-matrix, -eye_m],  # -(A u + s) <= -b
-                [np.zeros((m, 2)), -eye_m],  # -s <= 0
-                [eye_2, np.zeros((2, m))],  # u <= high
-                [-eye_2, np.zeros((2, m))],  # -u <= -low
-            ]
-        )
-        b = np.concatenate([-rhs, np.zeros(m), high, -low])
-        p = sparse.csc_matrix((np.ones(2), (np.arange(2), np.arange(2))), shape=(m + 2, m + 2))
-        q = np.concatenate([-u_ref, np.full(m, self.soft_penalty)])
-        settings = clarabel.DefaultSettings()
-        settings.verbose = False
-        try:
-            solver = clarabel.DefaultSolver(p, q, sparse.csc_matrix(a), b, [clarabel.NonnegativeConeT(2 * m + 4)], settings)
-            solution = solver.solve()
-        except (RuntimeError, ValueError, ArithmeticError) as error:
-            return QPSolution(None, "failed", time.perf_counter() - start, f"{type(error).__name__}: {error}")
-        raw = str(solution.status).split(".")[-1]
-        status = _CLARABEL_STATUS.get(raw, "failed")
-        u = np.asarray(solution.x[:2], dtype=np.float64)
-        if status not in ("optimal", "inaccurate") or not np.all(np.isfinite(u)):
-            return QPSolution(None, "failed" if status != "infeasible" else status, time.perf_counter() - start, raw)
-        return QPSolution(u, status, time.perf_counter() - start, raw)
+        if low[1] != high[1]:
+            raise ValueError(f"ExactSoftQP needs a fixed steering (low[1] == high[1]), got {low[1]} and {high[1]}")
+        k = matrix[:, 0]
+        c = rhs - matrix[:, 1] * low[1]
+        sloped = np.abs(k) > FEASIBILITY_TOL
+        kinks = np.sort(np.clip(c[sloped] / k[sloped], low[0], high[0]))
+        edges = np.concatenate([[low[0]], kinks, [high[0]]])
+        middles = 0.5 * (edges[:-1] + edges[1:])
+        violated = (c[None, :] - middles[:, None] * k[None, :]) > 0.0  # (pieces, rows), fixed on each piece
+        stationary = np.clip(u_ref[0] + self.soft_penalty * (violated * k[None, :]).sum(axis=1), edges[:-1], edges[1:])
+        candidates = np.concatenate([edges, stationary])
+        objective = 0.5 * (candidates - u_ref[0]) ** 2 + self.soft_penalty * np.maximum(
+            c[None, :] - candidates[:, None] * k[None, :], 0.0
+        ).sum(axis=1)
+        u = np.array([candidates[int(np.argmin(objective))], low[1]])
+        return QPSolution(u, "optimal", time.perf_counter() - start, "exact soft")
 
 
 BACKENDS = ("fast", "cvxpy")

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any, Protocol
 
 import gymnasium as gym
 import numpy as np
+import torch as th
 
 from sb3_usdc.common.uncertainty import UncertaintyEstimate
 from sb3_usdc.safety.filter import SafetyFilter, critic_vote
@@ -28,6 +31,27 @@ _PROCESS_DEFAULT: dict[str, Estimator | None] = {"estimator": None}
 def set_process_default_estimator(estimator: Estimator | None) -> None:
     """Estimator used by every :class:`HOCBFSafetyFilter` of this process that has none of its own (None clears it)."""
     _PROCESS_DEFAULT["estimator"] = estimator
+
+
+@contextmanager
+def one_torch_thread() -> Iterator[None]:
+    """
+    Run torch on one intra-op thread inside the block, then restore the previous setting.
+
+    The filter evaluates the critics on one observation and one action: a batch of 1, where extra threads only add
+    synchronisation. On the shared 2-core machine one call took ~48 ms with 2 threads and ~1 ms with 1, in the
+    training process (``DummyVecEnv``) as in every ``SubprocVecEnv`` worker (which would otherwise start with one
+    thread per core each). Switching costs ~0.5 us and leaves the training updates on their own thread count.
+    """
+    previous = th.get_num_threads()
+    if previous == 1:
+        yield
+        return
+    th.set_num_threads(1)
+    try:
+        yield
+    finally:
+        th.set_num_threads(previous)
 
 
 class HOCBFSafetyFilter(gym.ActionWrapper):
@@ -61,7 +85,8 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
     :param estimator: uncertainty estimator (``evaluate(observation, actions) -> UncertaintyEstimate``)
     :param filter_kwargs: keyword arguments of :class:`~sb3_usdc.safety.filter.SafetyFilter` (``n_obstacles``,
         ``n_boundary``, ``decay``, ``gamma``, ``margin_form``, ``margin_gain``, ``constant_velocity``,
-        ``road_model``, ``backend``, ``n_linearizations``, ``soft_penalty``, ``tol``); see ``docs/safety_filter.md``
+        ``road_model``, ``backend``, ``n_linearizations``, ``soft_penalty``, ``max_lateral_acceleration``,
+        ``tol``); see ``docs/safety_filter.md``
     """
 
     def __init__(self, env: gym.Env, mode: str = "usdc", estimator: Estimator | None = None, **filter_kwargs: Any):
@@ -125,7 +150,8 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
                     "HOCBFSafetyFilter(mode='usdc') has no uncertainty estimator: train with SafetyFilterCallback, "
                     "call sb3_usdc.safety.attach_model(env, model) or set_safety_estimator(...) first"
                 )
-            estimate = estimator.evaluate(self._last_obs, u_rl[None].astype(np.float32))
+            with one_torch_thread():
+                estimate = estimator.evaluate(self._last_obs, u_rl[None].astype(np.float32))
             sigma_ju = float(estimate.sigma_ju[0])
             cvar_rl = np.asarray(estimate.cvar[0])
             report.update(sigma_ju=sigma_ju, p=float(estimate.ju_percentile[0]))
@@ -141,7 +167,8 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
         )  # fmt: skip
         executed = u_cbf if intervened else u_rl
         if cvar_rl is not None and intervened:
-            estimate_cbf = estimator.evaluate(self._last_obs, u_cbf[None].astype(np.float32))
+            with one_torch_thread():
+                estimate_cbf = estimator.evaluate(self._last_obs, u_cbf[None].astype(np.float32))
             share, use_rl = critic_vote(cvar_rl, np.asarray(estimate_cbf.cvar[0]), report["p"])
             report["vote_share"] = share
             executed = u_rl if use_rl else u_cbf

@@ -1,0 +1,137 @@
+"""
+Closed loop of the HOCBF safety filter on the intersection environment with scripted policies.
+
+For every policy, the same seeded episodes (default traffic) run without the filter (``off``), with the Dir-CBF
+baseline (``direct``) and in mode ``usdc`` with an untrained tiny USDC model attached (its critics vote, so
+``usdc`` executes ``u_RL`` at some interventions). Prints a Markdown table of collisions, off-road exits,
+arrivals and the ladder stages used.
+
+Policies (``u = [a_lon, delta_f]`` normalised; positive steering turns to the driver's right):
+
+* ``const-straight``: ``[0.6, 0]`` on the straight task (no lane keeping: any heading change persists)
+* ``const-left`` / ``const-right``: ``[0.3, -0.3]`` / ``[0.3, 0.3]`` on the left / right task (circles off the road)
+* ``pursuit-<task>``: throttle 0.3 and pure-pursuit steering on the observed waypoint 6 m ahead, per task
+* ``random``: uniform random actions (seeded), random task
+
+Usage::
+
+    python benchmarks/filter_closed_loop.py --episodes 10
+    python benchmarks/filter_closed_loop.py --episodes 10 --policies const-straight random --modes off direct
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections import Counter
+from collections.abc import Callable
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from sb3_usdc.envs import ENV_ID, register_envs
+from sb3_usdc.safety import HOCBFSafetyFilter, attach_model
+
+Policy = Callable[[np.ndarray, np.random.Generator], np.ndarray]
+
+
+def constant(action: tuple[float, float]) -> Policy:
+    """A policy that always returns ``action``."""
+    return lambda obs, rng: np.array(action, dtype=np.float32)
+
+
+def pursuit(env: gym.Env, throttle: float = 0.3, waypoint: int = 1) -> Policy:
+    """
+    Constant throttle and pure-pursuit steering ``delta = atan(2 L sin(alpha) / l_d)`` on one observed waypoint.
+
+    :param env: the (wrapped) intersection environment, for its observation layout and bounds
+    :param throttle: normalised ``a_lon``
+    :param waypoint: index of the waypoint (0 is 3 m ahead of the ego's projection)
+    """
+    base = env.unwrapped
+    layout, wheelbase, max_steer = base.observation_layout, base.vehicle.WHEELBASE, base.action_high[1]
+
+    def act(obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        blocks = layout.split(obs)
+        heading = float(blocks["ego"][5]) * np.pi
+        dx, dy = blocks["waypoints"][waypoint] * 50.0
+        alpha = np.arctan2(dy, dx) - heading
+        delta = np.arctan(2.0 * wheelbase * np.sin(alpha) / max(np.hypot(dx, dy), 1.0))
+        return np.array([throttle, np.clip(delta / max_steer, -1.0, 1.0)], dtype=np.float32)
+
+    return act
+
+
+POLICIES: dict[str, tuple[str, Callable[[gym.Env], Policy]]] = {
+    "const-straight": ("straight", lambda env: constant((0.6, 0.0))),
+    "const-left": ("left", lambda env: constant((0.3, -0.3))),
+    "const-right": ("right", lambda env: constant((0.3, 0.3))),
+    "pursuit-straight": ("straight", pursuit),
+    "pursuit-left": ("left", pursuit),
+    "pursuit-right": ("right", pursuit),
+    "random": ("random", lambda env: lambda obs, rng: rng.uniform(-1.0, 1.0, 2).astype(np.float32)),
+}
+MODES = ("off", "direct", "usdc")
+
+
+def tiny_model(env: gym.Env):
+    """An untrained small USDC model (its critics only serve the vote of mode ``usdc``)."""
+    from sb3_usdc.usdc import USDC
+
+    return USDC("MlpPolicy", env, n_critics=3, n_quantiles=8, policy_kwargs=dict(net_arch=[32, 32]), seed=0, device="cpu")
+
+
+def run(policy_name: str, mode: str, episodes: int, filter_kwargs: dict) -> dict:
+    """Outcomes and stage counts of ``episodes`` seeded episodes (seeds 0 .. episodes - 1)."""
+    task, make_policy = POLICIES[policy_name]
+    env = HOCBFSafetyFilter(gym.make(ENV_ID, config={"task": task}), mode=mode, **filter_kwargs)
+    if mode == "usdc":
+        attach_model(env, tiny_model(env))
+    outcomes, stages, steps, start = Counter(), Counter(), 0, time.perf_counter()
+    for seed in range(episodes):
+        obs, _ = env.reset(seed=seed)
+        policy, rng = make_policy(env), np.random.default_rng(seed)
+        while True:
+            obs, _, terminated, truncated, info = env.step(policy(obs, rng))
+            stages[info["safety"]["stage"]] += 1
+            steps += 1
+            if terminated or truncated:
+                break
+        outcome = (
+            "offroad" if info["offroad"] else "collision" if info["crashed"] else "arrived" if info["arrived"] else "frozen"
+        )
+        outcomes[outcome] += 1
+    return {"outcomes": outcomes, "stages": stages, "steps": steps, "seconds": time.perf_counter() - start}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--policies", nargs="+", default=list(POLICIES), choices=list(POLICIES))
+    parser.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES))
+    parser.add_argument("--decay", type=float, default=None, help="lambda of the filter (default: the filter's)")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    register_envs()
+    filter_kwargs = {} if args.decay is None else {"decay": args.decay}
+    settings = filter_kwargs or "defaults"
+    print(f"{args.episodes} episodes per row (seeds 0-{args.episodes - 1}), default traffic, filter {settings}\n")
+    print("| policy | mode | collision | off-road | arrived | frozen | stages (none/hard/relaxed/soft/emergency) | s |")
+    print("|---|---|---|---|---|---|---|---|")
+    for policy_name in args.policies:
+        for mode in args.modes:
+            r = run(policy_name, mode, args.episodes, filter_kwargs)
+            o, s = r["outcomes"], r["stages"]
+            stage_text = (
+                "-" if mode == "off" else "/".join(str(s[k]) for k in ("none", "hard", "relaxed", "soft", "emergency"))
+            )
+            print(
+                f"| {policy_name} | {mode} | {o['collision']} | {o['offroad']} | {o['arrived']} | {o['frozen']} "
+                f"| {stage_text} | {r['seconds']:.0f} |",
+                flush=True,
+            )
+
+
+if __name__ == "__main__":
+    main()
