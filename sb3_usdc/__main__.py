@@ -3,7 +3,7 @@
 A short USDC training on the unsignalized intersection (``sb3_usdc/Intersection-v0``, random tasks, policy at 5 Hz)
 with the HOCBF safety filter in ``usdc`` mode, wired to the model by :class:`~sb3_usdc.safety.SafetyFilterCallback`;
 it saves the zip, then evaluates it on the three tasks (policy at 10 Hz, filter on) and prints the paper's Table I
-rows for it. The defaults finish in about 10-15 minutes on 2 CPU cores; a result worth reading needs far longer
+rows for it. The defaults finish in about 5 minutes on 2 CPU cores; a result worth reading needs far longer
 training (``examples/`` and ``docs/results/``).
 """
 
