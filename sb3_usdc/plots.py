@@ -68,7 +68,8 @@ def plot_learning_curves(run_dirs: list[Path], out: Path, window: int = 50, poin
     import matplotlib.pyplot as plt
 
     runs = [read_monitor(Path(d)) for d in run_dirs]
-    grid = np.linspace(0, min(run["t_steps"][-1] for run in runs), points)
+    # from the step where every run has finished an episode (no empty windows) to where the shortest run ends
+    grid = np.linspace(max(run["t_steps"][0] for run in runs), min(run["t_steps"][-1] for run in runs), points)
     fig, axes = plt.subplots(1, 4, figsize=(16, 3.5))
     for ax, (key, title) in zip(axes, CURVES, strict=True):
         curves = np.array([binned_curve(run["t_steps"], run[key], grid, window) for run in runs])
