@@ -97,6 +97,11 @@ class RunningBuffer:
             return self.values[: self.count]
         return np.roll(self.values, -self.pos)
 
+    @property
+    def _unordered(self) -> np.ndarray:
+        """The stored values in storage order (statistics and percentiles do not need the time order)."""
+        return self.values[: len(self)]
+
     def add(self, values: np.ndarray) -> None:
         """Append values (scalar or 1-D), overwriting the oldest once full."""
         for value in np.atleast_1d(np.asarray(values, dtype=np.float64)):
@@ -108,7 +113,7 @@ class RunningBuffer:
         """(mean, std) of the stored values; (0, inf) with fewer than two values."""
         if len(self) < 2:
             return 0.0, float("inf")
-        data = self.filled
+        data = self._unordered
         return float(data.mean()), float(data.std())
 
     def percentile(self, x: np.ndarray) -> np.ndarray:
@@ -120,8 +125,8 @@ class RunningBuffer:
         x = np.atleast_1d(np.asarray(x, dtype=np.float64))
         if len(self) == 0:
             return np.full(x.shape, 0.5)
-        data = np.sort(self.filled)
-        return np.searchsorted(data, x, side="right") / len(data)
+        data = self._unordered
+        return np.count_nonzero(data <= x[:, None], axis=1) / len(data)
 
 
 class UncertaintyTracker:
