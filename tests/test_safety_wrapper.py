@@ -25,6 +25,11 @@ def close_env() -> SyntheticSceneEnv:
     return SyntheticSceneEnv(vehicles=((15.0, 0.0, 0.0, 0.0),), dt=0.1, max_steps=30)
 
 
+def hard_env() -> SyntheticSceneEnv:
+    """8 m/s, a stopped car 20 m ahead: full throttle is filtered by the hard QP (no infeasibility)."""
+    return SyntheticSceneEnv(vehicles=((20.0, 0.0, 0.0, 0.0),), dt=0.1, max_steps=30)
+
+
 def open_env() -> SyntheticSceneEnv:
     """Nothing within reach: the filter never intervenes."""
     return SyntheticSceneEnv(vehicles=((200.0, 50.0, 0.0, 0.0),), dt=0.1, max_steps=30)
@@ -133,7 +138,7 @@ def test_mode_direct_always_filters_with_the_plain_margin():
 )
 def test_mode_usdc_votes_between_rl_and_cbf(cvar_rl, percentile, executed):
     estimator = FakeEstimator(FULL_THROTTLE, cvar_rl, [2, 2, 2], sigma_ju=4.0, percentile=percentile)
-    env = HOCBFSafetyFilter(close_env(), mode="usdc", estimator=estimator)
+    env = HOCBFSafetyFilter(hard_env(), mode="usdc", estimator=estimator)
     env.reset()
     _, _, _, _, info = env.step(FULL_THROTTLE)
     report = info["safety"]
@@ -326,10 +331,31 @@ def test_critic_calls_run_on_one_torch_thread_and_restore_the_setting():
     th.set_num_threads(2)
     try:
         estimator = ThreadRecorder(FULL_THROTTLE, [0.0, 0.0], [1.0, 1.0])
-        env = HOCBFSafetyFilter(close_env(), mode="usdc", estimator=estimator)
+        env = HOCBFSafetyFilter(hard_env(), mode="usdc", estimator=estimator)
         env.reset(seed=0)
         env.step(FULL_THROTTLE)
         assert estimator.threads == [1, 1]  # u_RL, then u_CBF for the vote
         assert th.get_num_threads() == 2
     finally:
         th.set_num_threads(previous)
+
+
+def test_vote_never_lets_u_rl_through_an_infeasible_qp():
+    # critics that always prefer u_RL, p = 0: the vote would pick u_RL whenever it is held
+    estimator = FakeEstimator(FULL_THROTTLE, [9, 9, 9], [0, 0, 0], percentile=0.0)
+    env = HOCBFSafetyFilter(
+        SyntheticSceneEnv(vehicles=((9.0, 0.0, 0.0, 0.0),), dt=0.1, max_steps=30), mode="usdc", estimator=estimator
+    )
+    env.reset()
+    seen = set()
+    for _ in range(10):
+        _, _, terminated, truncated, info = env.step(FULL_THROTTLE)
+        report = info["safety"]
+        seen.add(report["stage"])
+        if report["stage"] in ("soft", "emergency"):
+            assert report["executed"] == "cbf" and np.isnan(report["vote_share"])
+        elif report["stage"] in ("hard", "relaxed"):
+            assert report["executed"] == "rl"
+        if terminated or truncated:
+            break
+    assert seen & {"soft", "emergency"}, seen

@@ -23,6 +23,10 @@ class Estimator(Protocol):
     def evaluate(self, observation: Any, actions: np.ndarray) -> UncertaintyEstimate: ...
 
 
+# ladder stages whose u_CBF satisfies every row with a margin (hard: W(sigma_JU), relaxed: W(0)): only there may the
+# critics vote for u_RL
+VOTING_STAGES = ("hard", "relaxed")
+
 # Estimator of the model being trained in this process, for filters that were given none (e.g. the evaluation env
 # that rl-zoo3's EvalCallback builds with the same wrapper): set by SafetyFilterCallback for the duration of learn().
 _PROCESS_DEFAULT: dict[str, Estimator | None] = {"estimator": None}
@@ -63,7 +67,9 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
     * ``"usdc"``: the rows' margin is ``W(sigma_JU)`` with sigma_JU of ``u_RL`` (E29-E30); when the QP changes
       the action, the ensemble critics vote (E31): ``u_RL`` is executed iff the share of members with
       ``CVaR(s, u_RL) >= CVaR(s, u_CBF)`` is above ``p``, the percentile of sigma_JU in its running buffer, else
-      ``u_CBF``. Needs an estimator (``estimator=`` or :meth:`set_safety_estimator`, which
+      ``u_CBF``. The vote is held only when the QP met its rows (ladder stages ``hard`` / ``relaxed``); at the
+      ``soft`` and ``emergency`` stages the filtered action is executed. Needs an estimator (``estimator=`` or
+      :meth:`set_safety_estimator`, which
       :class:`~sb3_usdc.safety.callbacks.SafetyFilterCallback` and
       :func:`~sb3_usdc.safety.callbacks.attach_model` call); a filter without one uses the process default that
       :class:`~sb3_usdc.safety.callbacks.SafetyFilterCallback` sets during ``learn()`` (so evaluation envs built
@@ -166,7 +172,9 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
             n_rows=result.n_rows, solve_time=result.solve_time, margin=result.margin,
         )  # fmt: skip
         executed = u_cbf if intervened else u_rl
-        if cvar_rl is not None and intervened:
+        # the vote (E31) chooses between u_RL and a u_CBF that satisfies the hard rows; when the QP had to leave them
+        # (soft / emergency stages) the filtered action is executed: an infeasible QP never lets u_RL through
+        if cvar_rl is not None and result.stage in VOTING_STAGES:
             with one_torch_thread():
                 estimate_cbf = estimator.evaluate(self._last_obs, u_cbf[None].astype(np.float32))
             share, use_rl = critic_vote(cvar_rl, np.asarray(estimate_cbf.cvar[0]), report["p"])
