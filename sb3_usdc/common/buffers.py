@@ -47,7 +47,21 @@ class _BootstrapMasksMixin:
     to_torch: Any
     samples_class: type
 
-    def _init_masks(self, n_critics: int, bootstrap_prob: float) -> None:
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        device: th.device | str = "auto",
+        n_envs: int = 1,
+        optimize_memory_usage: bool = False,
+        handle_timeout_termination: bool = True,
+        n_critics: int = 5,
+        bootstrap_prob: float = 0.8,
+    ):
+        super().__init__(  # type: ignore[call-arg]
+            buffer_size, observation_space, action_space, device, n_envs, optimize_memory_usage, handle_timeout_termination
+        )
         if n_critics < 1:
             raise ValueError(f"n_critics must be >= 1, got {n_critics}")
         if not 0.0 < bootstrap_prob <= 1.0:
@@ -88,23 +102,6 @@ class BootstrapReplayBuffer(_BootstrapMasksMixin, ReplayBuffer):
 
     samples_class = BootstrapReplayBufferSamples
 
-    def __init__(
-        self,
-        buffer_size: int,
-        observation_space: spaces.Space,
-        action_space: spaces.Space,
-        device: th.device | str = "auto",
-        n_envs: int = 1,
-        optimize_memory_usage: bool = False,
-        handle_timeout_termination: bool = True,
-        n_critics: int = 5,
-        bootstrap_prob: float = 0.8,
-    ):
-        super().__init__(
-            buffer_size, observation_space, action_space, device, n_envs, optimize_memory_usage, handle_timeout_termination
-        )
-        self._init_masks(n_critics, bootstrap_prob)
-
 
 class DictBootstrapReplayBuffer(_BootstrapMasksMixin, DictReplayBuffer):
     """
@@ -112,20 +109,3 @@ class DictBootstrapReplayBuffer(_BootstrapMasksMixin, DictReplayBuffer):
     """
 
     samples_class = DictBootstrapReplayBufferSamples
-
-    def __init__(
-        self,
-        buffer_size: int,
-        observation_space: spaces.Dict,
-        action_space: spaces.Space,
-        device: th.device | str = "auto",
-        n_envs: int = 1,
-        optimize_memory_usage: bool = False,
-        handle_timeout_termination: bool = True,
-        n_critics: int = 5,
-        bootstrap_prob: float = 0.8,
-    ):
-        super().__init__(
-            buffer_size, observation_space, action_space, device, n_envs, optimize_memory_usage, handle_timeout_termination
-        )
-        self._init_masks(n_critics, bootstrap_prob)
