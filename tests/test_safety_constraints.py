@@ -88,17 +88,22 @@ def test_centred_circle_gives_corrected_e26():
         np.testing.assert_allclose(-rhs, dt * h_dot + decay * h + dt**2 * v**2)
 
 
+def assert_gradients_match_finite_differences(state, pairs, action) -> None:
+    """The TTCBF rows' gradient w.r.t. u = [a, tan(delta)] against central differences of the row values."""
+    grad = ttcbf_gradients(state, pairs, action, WHEELBASE, 0.2)
+    for k in range(2):
+        step = np.zeros(2)
+        step[k] = 1e-6
+        values = [ttcbf_values(state, pairs, action + s, WHEELBASE, 0.2, 0.1) for s in (step, -step)]
+        np.testing.assert_allclose(grad[:, k], (values[0] - values[1]) / 2e-6, rtol=1e-5, atol=1e-6)
+
+
 def test_gradients_match_finite_differences():
     rng = np.random.default_rng(3)
     for moving in (False, True):
         for _ in range(10):
             state, pairs, action = random_case(rng, moving)
-            grad = ttcbf_gradients(state, pairs, action, WHEELBASE, 0.2)
-            for k in range(2):
-                step = np.zeros(2)
-                step[k] = 1e-6
-                values = [ttcbf_values(state, pairs, action + s, WHEELBASE, 0.2, 0.1) for s in (step, -step)]
-                np.testing.assert_allclose(grad[:, k], (values[0] - values[1]) / 2e-6, rtol=1e-5, atol=1e-6)
+            assert_gradients_match_finite_differences(state, pairs, action)
 
 
 def test_linearisation_is_exact_at_the_nominal_action_and_close_nearby():
@@ -204,12 +209,7 @@ def test_half_plane_derivatives_match_finite_differences():
         np.testing.assert_allclose(h, h_0)
         np.testing.assert_allclose(h_dot, (h_plus - h_minus) / (2 * eps), rtol=1e-5, atol=1e-4)
         np.testing.assert_allclose(h_ddot, (h_plus - 2 * h_0 + h_minus) / eps**2, rtol=1e-4, atol=1e-3)
-        grad = ttcbf_gradients(state, pairs, action, WHEELBASE, 0.2)
-        for k in range(2):
-            step = np.zeros(2)
-            step[k] = 1e-6
-            values = [ttcbf_values(state, pairs, action + s, WHEELBASE, 0.2, 0.1) for s in (step, -step)]
-            np.testing.assert_allclose(grad[:, k], (values[0] - values[1]) / 2e-6, rtol=1e-5, atol=1e-6)
+        assert_gradients_match_finite_differences(state, pairs, action)
 
 
 def test_road_model_flags_only_boundary_pairs():
