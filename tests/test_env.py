@@ -225,6 +225,33 @@ def test_reward_terms():
     assert terms["safety"] <= 0.0 and terms["destination"] <= 0.0 and terms["action"] <= 0.0
 
 
+@pytest.mark.parametrize("weight", [0.1, 1.0])
+def test_destination_reward_weight(weight):
+    # r_des = -w_des * d_des^2 with d_des = remaining route / route at reset (E33c with the weight of docs/environment.md)
+    env = make_env(destination_reward_weight=weight)
+    env.reset(seed=6)
+    _, _, _, _, info = env.step(np.array([0.0, 0.0]))
+    d_des = env.unwrapped._measurements["remaining"] / env.unwrapped._initial_remaining
+    assert 0.9 < d_des <= 1.0
+    assert info["rewards"]["destination"] == pytest.approx(-weight * d_des**2)
+
+
+def test_waiting_scores_above_a_collision():
+    # a stopped ego on its route must not lose more per episode than a collision costs (docs/environment.md)
+    env = make_env()
+    env.reset(seed=6)
+    total, steps = 0.0, 0
+    for _ in range(30):
+        _, reward, terminated, truncated, info = env.step(np.array([-1.0, 0.0]))
+        total += reward - info["rewards"]["safety"]  # traffic may pass close by; the sign of the rest is the point
+        steps += 1
+        if terminated or truncated:
+            break
+    per_step = total / steps
+    horizon = env.unwrapped.config["duration"] * env.unwrapped.config["policy_frequency"]
+    assert per_step * horizon > env.unwrapped.config["collision_reward"]
+
+
 def test_render_rgb_array(monkeypatch):
     monkeypatch.delenv("SDL_VIDEODRIVER", raising=False)  # highway-env draws nothing under the "dummy" driver
     env = gym.make(ENV_ID, render_mode="rgb_array")

@@ -152,6 +152,7 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
                 "boundary_radius": 10.0,  # [m]
                 "collision_reward": -50.0,
                 "arrived_reward": 50.0,
+                "destination_reward_weight": 0.1,  # w_des in -w_des * d_des^2 (docs/environment.md, "Paper mapping: reward")
                 "reward_position_scale": 20.0,  # [m]
                 "reward_speed_scale": 10.0,  # [m/s]
                 "fast_paths": True,
@@ -492,7 +493,7 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
             "arrival": float(self.config["arrived_reward"]) if arrived else 0.0,  # E32c
             "reference": 3.0 / (1.0 + m["r_ref"]),  # E33a-b
             "action": -float(action @ (R_U_WEIGHTS * action) + delta_u @ (R_DELTA_WEIGHTS * delta_u)),  # E33c, r_act
-            "destination": -float(d_des**2),  # E33c, r_des
+            "destination": -float(self.config["destination_reward_weight"] * d_des**2),  # E33c, r_des (weighted)
             "safety": r_safe,  # E33d
         }
 
