@@ -112,10 +112,13 @@ def main() -> None:
     parser.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES))
     parser.add_argument("--decay", type=float, default=None, help="lambda of the filter (default: the filter's)")
     parser.add_argument("--gamma", type=float, default=None, help="Gamma of the TTCBF margin (default: the filter's)")
+    parser.add_argument("--static", action="store_true", help="static obstacles in the derivatives (constant_velocity=False)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     register_envs()
     filter_kwargs = {key: value for key, value in (("decay", args.decay), ("gamma", args.gamma)) if value is not None}
+    if args.static:
+        filter_kwargs["constant_velocity"] = False
     settings = filter_kwargs or "defaults"
     print(f"{args.episodes} episodes per row (seeds 0-{args.episodes - 1}), default traffic, filter {settings}\n")
     print("| policy | mode | collision | off-road | arrived | frozen | stages (none/hard/relaxed/soft/emergency) | s |")

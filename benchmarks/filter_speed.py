@@ -2,12 +2,19 @@
 Latency of the HOCBF safety filter: per-QP time of both back-ends, the whole filter step, and env steps/s.
 
 Scenes come from the intersection environment (``sb3_usdc/Intersection-v0``, rolled out under the filter in mode
-``"direct"`` with a random policy) and from random synthetic scenes. Prints Markdown tables.
+``"direct"`` with a random policy) and from random synthetic scenes. The environments of the steps/s table are stepped
+in turn, one step each with the same actions, so that the machine's load hits them alike. Prints Markdown tables.
+
+Mode ``"usdc"`` uses an untrained default-size USDC model whose running uncertainty buffers are full and, as in
+training, get one new value per step (outside the timings). ``--estimator`` adds the uncertainty estimator as it
+was before its lean evaluation (:class:`LegacyEstimator`, kept here as the "before" of that change): the time of one
+``evaluate`` call of both, and the env with the filter in mode ``"usdc"`` with the old estimator.
 
 Usage::
 
     python benchmarks/filter_speed.py --steps 300
     python benchmarks/filter_speed.py --steps 300 --no-env   # synthetic scenes only
+    python benchmarks/filter_speed.py --steps 300 --estimator   # estimator before / after
 """
 
 from __future__ import annotations
@@ -17,22 +24,95 @@ import os
 import time
 from collections.abc import Callable
 from functools import partial
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import torch as th
 
-from sb3_usdc.safety import HOCBFSafetyFilter, SafetyFilter, attach_model
+from sb3_usdc.common.quantiles import member_cvar
+from sb3_usdc.common.uncertainty import (
+    RunningBuffer,
+    UncertaintyEstimate,
+    UncertaintyEstimator,
+    UncertaintyTracker,
+    aleatoric_uncertainty,
+    epistemic_uncertainty,
+    joint_uncertainty,
+)
+from sb3_usdc.safety import HOCBFSafetyFilter, SafetyFilter
 from sb3_usdc.safety.constraints import linearize_rows, normalize_rows, select_pairs
 from sb3_usdc.safety.scene import Scene
 from sb3_usdc.safety.synthetic import SyntheticSceneEnv
+from sb3_usdc.safety.wrapper import one_torch_thread
 
-# (label, wrapper mode or None for the bare env, back-end); "usdc" adds the critic calls of an (untrained) USDC model
+# (label, wrapper mode or None for the bare env, back-end, estimator class); "usdc" adds the critic calls of an
+# (untrained) USDC model
 ENV_CONFIGS = [
-    ("no filter", None, None),
-    ("direct, fast", "direct", "fast"),
-    ("direct, cvxpy", "direct", "cvxpy"),
-    ("usdc, fast", "usdc", "fast"),
+    ("no filter", None, None, None),
+    ("direct, fast", "direct", "fast", None),
+    ("direct, cvxpy", "direct", "cvxpy", None),
+    ("usdc, fast", "usdc", "fast", UncertaintyEstimator),
 ]
+
+
+def legacy_stats(buffer: RunningBuffer) -> tuple[float, float]:
+    """``RunningBuffer.stats`` before its cache: recomputed at every call."""
+    if len(buffer) < 2:
+        return 0.0, float("inf")
+    data = buffer.values[: len(buffer)]
+    return float(data.mean()), float(data.std())
+
+
+class LegacyEstimator(UncertaintyEstimator):
+    """
+    :class:`~sb3_usdc.common.uncertainty.UncertaintyEstimator` before its lean evaluation: the policy's device looked
+    up and the CVaR weights built at every call, the statistics in torch with three device-to-host copies, the
+    running statistics recomputed at every call.
+    """
+
+    @th.no_grad()
+    def quantiles(self, observations: Any, actions: np.ndarray) -> th.Tensor:
+        obs_tensor, _ = self.policy.obs_to_tensor(observations)
+        scaled = self.policy.scale_action(np.asarray(actions, dtype=np.float32).reshape(len(actions), -1))
+        act_tensor = th.as_tensor(scaled, device=self.policy.device, dtype=th.float32)
+        return self.policy.critic(obs_tensor, act_tensor)
+
+    def evaluate_batch(self, observations: Any, actions: np.ndarray) -> UncertaintyEstimate:
+        quantiles = self.quantiles(observations, actions)
+        cvar = member_cvar(quantiles, self.cvar_beta)
+        sigma_eu = epistemic_uncertainty(cvar).cpu().numpy().astype(np.float64)
+        sigma_au = aleatoric_uncertainty(quantiles).cpu().numpy().astype(np.float64)
+        tracker = self.tracker
+        sigma_ju = joint_uncertainty(sigma_au, sigma_eu, legacy_stats(tracker.au), legacy_stats(tracker.eu))
+        data = tracker.ju.values[: len(tracker.ju)]
+        percentile = (
+            np.count_nonzero(data <= sigma_ju[:, None], axis=1) / len(data) if len(data) else np.full(sigma_ju.shape, 0.5)
+        )
+        return UncertaintyEstimate(
+            cvar=cvar.cpu().numpy().astype(np.float64),
+            sigma_eu=sigma_eu,
+            sigma_au=sigma_au,
+            sigma_ju=sigma_ju,
+            ju_percentile=percentile,
+        )
+
+
+def filled_tracker(size: int, rng: np.random.Generator) -> UncertaintyTracker:
+    """Running buffers holding ``size`` values (as after ``size`` collected steps)."""
+    tracker = UncertaintyTracker(size)
+    tracker.update(rng.uniform(0, 1, size), rng.uniform(0, 1, size))
+    return tracker
+
+
+def usdc_estimator(
+    env: gym.Env, estimator_class: type[UncertaintyEstimator], rng: np.random.Generator
+) -> UncertaintyEstimator:
+    """The estimator of an untrained default-size USDC model (seed 0) with full running buffers."""
+    from sb3_usdc.usdc import USDC
+
+    model = USDC("MlpPolicy", env, seed=0)
+    return estimator_class(model.policy, filled_tracker(model.uncertainty_buffer_size, rng), model.cvar_beta)
 
 
 def synthetic_scenes(n: int, seed: int = 0) -> list[Scene]:
@@ -50,21 +130,23 @@ def synthetic_scenes(n: int, seed: int = 0) -> list[Scene]:
     return scenes
 
 
-def env_scenes(n: int, seed: int = 0) -> tuple[list[Scene], gym.Env]:
-    """Scenes met along filtered (mode ``"direct"``) random-policy rollouts of the intersection environment."""
+def env_scenes(n: int, seed: int = 0) -> tuple[list[Scene], list[np.ndarray]]:
+    """Scenes and observations met along filtered (mode ``"direct"``) random-policy rollouts of the intersection
+    environment."""
     from sb3_usdc.envs import ENV_ID, register_envs
 
     register_envs()
     env = HOCBFSafetyFilter(gym.make(ENV_ID), mode="direct")
-    env.reset(seed=seed)
+    obs, _ = env.reset(seed=seed)
     env.action_space.seed(seed)
-    scenes = []
+    scenes, observations = [], []
     for _ in range(n):
         scenes.append(env.unwrapped.scene())
-        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        observations.append(obs)
+        obs, _, terminated, truncated, _ = env.step(env.action_space.sample())
         if terminated or truncated:
-            env.reset()
-    return scenes, env
+            obs, _ = env.reset()
+    return scenes, observations
 
 
 def timed(fn: Callable[[], object]) -> tuple[float, float]:
@@ -126,38 +208,80 @@ def filter_latency(scenes: list[Scene], u_rl: np.ndarray, backend: str) -> tuple
     return times, stages
 
 
-def steps_per_second(make_env: Callable[[], gym.Env], n_steps: int, seed: int = 0) -> tuple[float, list[float]]:
-    """Env steps/s under a random policy, and the wrapper's filter_time per step (if filtered)."""
-    env = make_env()
-    env.reset(seed=seed)
-    env.action_space.seed(seed)
-    filter_times = []
-    start = time.perf_counter()
+def estimator_latency(observations: list[np.ndarray], u_rl: np.ndarray) -> dict[str, list[tuple[float, float]]]:
+    """
+    One ``evaluate(observation, [u_RL])`` of :class:`LegacyEstimator` and of the current estimator, called in turn
+    on every observation, on one torch thread (as the filter does), and the critic forward alone. Both share the
+    policy and running buffers, which get one new value before every observation (outside the timings), as in
+    training.
+    """
+    from sb3_usdc.envs import ENV_ID
+
+    rng = np.random.default_rng(0)
+    after = usdc_estimator(gym.make(ENV_ID), UncertaintyEstimator, rng)
+    before = LegacyEstimator(after.policy, after.tracker, after.cvar_beta)
+    actions = u_rl[None].astype(np.float32)
+    scaled = th.as_tensor(after.policy.scale_action(actions))
+
+    def critic(observation: np.ndarray) -> None:
+        with th.inference_mode():
+            after.policy.critic(th.as_tensor(observation[None]), scaled)
+
+    times: dict[str, list[tuple[float, float]]] = {"before": [], "after": [], "critic forward alone": []}
+    with one_torch_thread():
+        before.evaluate(observations[0], actions), after.evaluate(observations[0], actions)
+        for observation in observations:
+            after.tracker.update(rng.uniform(0, 1, 1), rng.uniform(0, 1, 1))
+            times["before"].append(timed(partial(before.evaluate, observation, actions)))
+            times["after"].append(timed(partial(after.evaluate, observation, actions)))
+            times["critic forward alone"].append(timed(partial(critic, observation)))
+    return times
+
+
+def steps_per_second(
+    make_envs: dict[str, Callable[[], gym.Env]], n_steps: int, seed: int = 0
+) -> dict[str, tuple[float, list[float]]]:
+    """
+    Env steps/s under a random policy, and the wrapper's filter_time per step (if filtered), of every environment;
+    they are stepped in turn, one step each, with the same actions. Filters in mode ``"usdc"`` add one value to their
+    running buffers after every step, outside the time.
+    """
+    rng = np.random.default_rng(seed)
+    envs = {label: make_env() for label, make_env in make_envs.items()}
+    for env in envs.values():
+        env.reset(seed=seed)
+        env.action_space.seed(seed)
+    elapsed = dict.fromkeys(envs, 0.0)
+    filter_times: dict[str, list[float]] = {label: [] for label in envs}
     for _ in range(n_steps):
-        _, _, terminated, truncated, info = env.step(env.action_space.sample())
-        if "safety" in info:
-            filter_times.append(info["safety"]["filter_time"])
-        if terminated or truncated:
-            env.reset()
-    return n_steps / (time.perf_counter() - start), filter_times
+        for label, env in envs.items():
+            start = time.perf_counter()
+            _, _, terminated, truncated, info = env.step(env.action_space.sample())
+            if terminated or truncated:
+                env.reset()
+            elapsed[label] += time.perf_counter() - start
+            if "safety" in info:
+                filter_times[label].append(info["safety"]["filter_time"])
+            if isinstance(env, HOCBFSafetyFilter) and env.estimator is not None:
+                env.estimator.tracker.update(rng.uniform(0, 1, 1), rng.uniform(0, 1, 1))
+    return {label: (n_steps / elapsed[label], filter_times[label]) for label in envs}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=300, help="scenes / env steps per measurement")
     parser.add_argument("--no-env", action="store_true", help="synthetic scenes only")
+    parser.add_argument("--estimator", action="store_true", help="add the uncertainty estimator before its lean evaluation")
     parser.add_argument(
         "--torch-threads", type=int, default=2, help="torch threads of the process (the filter's critic calls use one)"
     )
     args = parser.parse_args()
-    import torch as th
-
     th.set_num_threads(args.torch_threads)  # as a training process would; the wrapper scopes its critic calls to 1
     u_rl = np.array([3.0, 0.0])  # full throttle, straight: the filter has work to do
 
     sources = {"synthetic": synthetic_scenes(args.steps)}
     if not args.no_env:
-        sources["intersection"] = env_scenes(args.steps)[0]
+        sources["intersection"], observations = env_scenes(args.steps)
 
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     print(f"{os.cpu_count()} cores, load average {load}, torch threads {args.torch_threads} (wall-clock times)\n")
@@ -175,22 +299,26 @@ def main() -> None:
         return
     from sb3_usdc.envs import ENV_ID
 
+    configs = list(ENV_CONFIGS)
+    if args.estimator:
+        print("\n| estimator | n | p50 (us) | p99 (us) | mean CPU (us) |\n|---|---|---|---|---|")
+        for name, samples in estimator_latency(observations, u_rl).items():
+            print(f"| evaluate(s, [u_RL]), {name} | {len(samples)} | {percentiles(samples)} |")
+        configs.append(("usdc, fast, estimator before", "usdc", "fast", LegacyEstimator))
+
+    def make_env(mode: str | None, backend: str | None, estimator_class: type[UncertaintyEstimator] | None) -> gym.Env:
+        env = gym.make(ENV_ID)
+        if mode is None:
+            return env
+        env = HOCBFSafetyFilter(env, mode=mode, backend=backend)
+        if estimator_class is not None:
+            env.set_safety_estimator(usdc_estimator(env, estimator_class, np.random.default_rng(0)))
+        return env
+
+    results = steps_per_second({label: partial(make_env, *config) for label, *config in configs}, args.steps)
     print("\n| env | steps/s | filter_time p50 (us) | filter_time p99 (us) | filter share of a step (p50) |")
     print("|---|---|---|---|---|")
-    for label, mode, backend in ENV_CONFIGS:
-
-        def make_env(mode: str | None = mode, backend: str | None = backend) -> gym.Env:
-            env = gym.make(ENV_ID)
-            if mode is None:
-                return env
-            env = HOCBFSafetyFilter(env, mode=mode, backend=backend)
-            if mode == "usdc":
-                from sb3_usdc.usdc import USDC
-
-                attach_model(env, USDC("MlpPolicy", env, seed=0))
-            return env
-
-        rate, filter_times = steps_per_second(make_env, args.steps)
+    for label, (rate, filter_times) in results.items():
         if filter_times:
             p50, p99 = np.percentile(filter_times, [50, 99]) * 1e6
             print(f"| {label} | {rate:.1f} | {p50:8.1f} | {p99:8.1f} | {100 * p50 * 1e-6 * rate:.1f} % |")

@@ -1,23 +1,41 @@
 #!/usr/bin/env bash
-# The recipe behind docs/results/: train USDC (filter on) and DSAC on the intersection for one seed, evaluate both
-# (and Dir-CBF, USDC w/o filter at test time) with 200 episodes per task at 10 Hz, and draw the learning curves.
-# Usage: bash examples/first_results.sh [STEPS] [SEED]     (run from the repository root; resumable per method:
-# rl-zoo3 saves checkpoints every --save-freq steps, pass -i logs/<algo>/<run>/rl_model_<N>_steps.zip to go on)
+# The recipe behind docs/results/first_100k/: train USDC (filter on) and DSAC on the intersection for one seed, one
+# process per core, evaluate both (and Dir-CBF, USDC with the filter off at test time) with 200 episodes per task at
+# 10 Hz, and draw the learning curves.
+#
+# Usage: bash examples/first_results.sh [STEPS] [SEED] [OUT]     (from the repository root, after the README install)
+#
+# Budget choices (docs/results/first_100k/README.md says how they were chosen): MlpPolicy [128, 128] for both methods
+# (the AttentionPolicy of hyperparams/ costs 150-220 ms per update here, 4-6x the MLP) and half an update per
+# environment step (train_freq 2, gradient_steps 1); everything else is hyperparams/usdc.yml and dsac.yml.
+# Resumable: rl-zoo3 saves a checkpoint every 10k steps; pass -i logs/<algo>/<run>/rl_model_<N>_steps.zip to go on.
 set -euo pipefail
 STEPS=${1:-100000}
 SEED=${2:-0}
-OUT=docs/results
+OUT=${3:-docs/results/first_100k}
+export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1
 mkdir -p "$OUT" logs
-for name in usdc dsac; do
-  nohup python -m sb3_usdc.baselines "$name" --seed "$SEED" --steps "$STEPS" -f logs --save-freq 10000 \
-      --eval-freq -1 > "logs/train_${name}_s${SEED}.log" 2>&1
-done
-usdc_zip=$(ls -d logs/usdc/sb3_usdc-Intersection-v0_* | tail -n 1)/sb3_usdc-Intersection-v0.zip
-dsac_zip=$(ls -d logs/dsac/sb3_usdc-Intersection-v0_* | tail -n 1)/sb3_usdc-Intersection-v0.zip
-python -m sb3_usdc.evaluate "$usdc_zip" --algo usdc --filter-mode usdc --name USDC --out "$OUT/usdc_s${SEED}"
-python -m sb3_usdc.evaluate "$usdc_zip" --algo usdc --filter-mode direct --name Dir-CBF --out "$OUT/dircbf_s${SEED}"
-python -m sb3_usdc.evaluate "$usdc_zip" --algo usdc --filter-mode off --name "USDC (filter off at test)" --out "$OUT/usdc_off_s${SEED}"
-python -m sb3_usdc.evaluate "$dsac_zip" --algo dsac --filter-mode off --name DSAC --out "$OUT/dsac_s${SEED}"
+
+train() {  # $1: baseline name
+  python -m sb3_usdc.baselines "$1" --seed "$SEED" --steps "$STEPS" -f logs --save-freq 10000 --eval-freq -1 \
+    --num-threads 1 --hyperparams policy:"'MlpPolicy'" policy_kwargs:"dict(net_arch=[128, 128])" train_freq:2 \
+    gradient_steps:1 > "logs/train_$1_s${SEED}.log" 2>&1
+}
+latest_zip() {  # $1: algo
+  echo "$(ls -d logs/"$1"/sb3_usdc-Intersection-v0_* | sort -t_ -k3 -n | tail -n 1)/sb3_usdc-Intersection-v0.zip"
+}
+evaluate() {  # $1: zip, $2: algo, $3: filter mode, $4: name, $5: output stem
+  python -m sb3_usdc.evaluate "$1" --algo "$2" --filter-mode "$3" --name "$4" --out "$OUT/$5_s${SEED}" --no-progress \
+    > "$OUT/$5_s${SEED}.log" 2>&1
+}
+
+(train dsac && evaluate "$(latest_zip dsac)" dsac off DSAC dsac) &
+train usdc
+usdc_zip=$(latest_zip usdc)
+evaluate "$usdc_zip" usdc usdc USDC usdc &
+evaluate "$usdc_zip" usdc direct Dir-CBF dircbf
+wait
+evaluate "$usdc_zip" usdc off "USDC (filter off at test)" usdc_off
 python -m sb3_usdc.evaluate --table "$OUT"/*_s"${SEED}".json | tee "$OUT/table_s${SEED}.md"
 python -m sb3_usdc.plots curves "$(dirname "$usdc_zip")" --out "$OUT/curves_usdc_s${SEED}.png"
-python -m sb3_usdc.plots curves "$(dirname "$dsac_zip")" --out "$OUT/curves_dsac_s${SEED}.png"
+python -m sb3_usdc.plots curves "$(dirname "$(latest_zip dsac)")" --out "$OUT/curves_dsac_s${SEED}.png"

@@ -12,6 +12,7 @@ from sb3_usdc.safety.constraints import (
     normalize_rows,
     select_pairs,
     ttcbf_gradients,
+    ttcbf_rows,
     ttcbf_values,
 )
 from sb3_usdc.safety.scene import Scene
@@ -210,6 +211,26 @@ def test_half_plane_derivatives_match_finite_differences():
         np.testing.assert_allclose(h_dot, (h_plus - h_minus) / (2 * eps), rtol=1e-5, atol=1e-4)
         np.testing.assert_allclose(h_ddot, (h_plus - 2 * h_0 + h_minus) / eps**2, rtol=1e-4, atol=1e-3)
         assert_gradients_match_finite_differences(state, pairs, action)
+
+
+def test_ttcbf_rows_are_the_taylor_sum_at_every_action():
+    """TTCBFRows, built once per state, against E25 from the derivatives at each action (point and half-plane pairs)."""
+    rng = np.random.default_rng(7)
+    dt, decay = 0.2, 0.3
+    for moving in (False, True):
+        state, pairs, _ = random_case(rng, moving)
+        nu = np.zeros((4, 2))
+        nu[2:] = [[0.6, 0.8], [-1.0, 0.0]]
+        pairs = BarrierPairs(pairs.offsets, pairs.points, pairs.velocities, pairs.radii, pairs.is_obstacle, nu)
+        rows = ttcbf_rows(state, pairs, WHEELBASE, dt, decay)
+        np.testing.assert_allclose(rows.h, barrier_values(state, pairs))
+        for _ in range(5):
+            action = np.array([rng.uniform(-5, 3), rng.uniform(-1, 1)])
+            h, h_dot, h_ddot = barrier_derivatives(state, pairs, action, WHEELBASE)
+            np.testing.assert_allclose(rows.values(action), dt * h_dot + 0.5 * dt**2 * h_ddot + decay * h, rtol=1e-12)
+            np.testing.assert_allclose(rows.gradients(action), ttcbf_gradients(state, pairs, action, WHEELBASE, dt))
+            matrix, rhs = rows.linearize(action)
+            np.testing.assert_allclose(matrix @ action - rhs, rows.values(action), rtol=1e-12, atol=1e-12)
 
 
 def test_road_model_flags_only_boundary_pairs():

@@ -1,13 +1,15 @@
-"""QP back-ends (E28): exact enumeration vs cvxpy + Clarabel, statuses, and the infeasibility ladder."""
+"""QP back-ends (E28): the fast exact one vs cvxpy + Clarabel and exact arithmetic, statuses, and the infeasibility ladder."""
 
 import pickle
+from fractions import Fraction
 
 import numpy as np
 import pytest
 
+from sb3_usdc.safety import qp
 from sb3_usdc.safety.constraints import normalize_rows, row_violation
 from sb3_usdc.safety.filter import SafetyFilter
-from sb3_usdc.safety.qp import CvxpyQP, ExactQP, ExactSoftQP, QPSolution, make_backend
+from sb3_usdc.safety.qp import FEASIBILITY_TOL, CvxpyQP, ExactQP, ExactSoftQP, QPSolution, make_backend
 from sb3_usdc.safety.scene import Scene
 
 LOW = np.array([-5.0, -1.0])
@@ -50,6 +52,148 @@ def test_infeasible_problem_is_reported_by_both_backends():
     assert ExactQP().solve(matrix, rhs, LOW, HIGH, np.zeros(2)).status == "infeasible"
 
 
+# --- the fast back-end on degenerate problems --------------------------------------------------------------------
+
+
+def unit_rows(rows: list[tuple[float, float, float]]) -> tuple[np.ndarray, np.ndarray]:
+    """``A`` and ``b`` of the rows ``a0 u0 + a1 u1 >= b`` given as ``(a0, a1, b)``, normalised; zero rows are kept
+    as they are (``normalize_rows`` would make ``0 >= b`` into ``0 >= +-1``)."""
+    table = np.array(rows, dtype=float).reshape(-1, 3)
+    norms = np.linalg.norm(table[:, :2], axis=1, keepdims=True)
+    table /= np.where(norms > 0.0, norms, 1.0)
+    return table[:, :2], table[:, 2]
+
+
+@pytest.mark.parametrize(
+    "rows, u_ref, expected",
+    [
+        # duplicate and parallel rows
+        ([(1, 0, 1), (1, 0, 1)], (0, 0), (1, 0)),
+        ([(1, 0, 1), (2, 0, 4)], (0, 0), (2, 0)),
+        ([(1, 0, 1), (1, 0, 1), (0, 1, 0.5), (0, 2, 1)], (0, 0), (1, 0.5)),
+        # zero rows: 0 >= b holds for b <= 0 (or within the tolerance), else nowhere
+        ([(0, 0, -1), (1, 0, 1)], (0, 0), (1, 0)),
+        ([(0, 0, 1e-10), (1, 0, 1)], (0, 0), (1, 0)),
+        ([(0, 0, 1)], (0, 0), None),
+        ([(0, 0, 0.5), (1, 0, 2.5)], (0, 0), None),
+        # u0 + u1 >= 4 meets the box [-5, 3] x [-1, 1] only at its corner (3, 1); so do the other rows (all active)
+        ([(1, 1, 4)], (0, 0), (3, 1)),
+        ([(1, 1, 4), (1, -1, 2), (1, 0, 3), (2, 1, 7)], (0, 0), (3, 1)),
+        ([(1, 0, 3)], (0, 0.5), (3, 0.5)),
+        # u_ref outside the box: its clipped value, or the segment of u0 + u1 = -1 in the box, from (0, -1) to (-2, 1)
+        ([(0, 1, -0.5)], (10, 5), (3, 1)),
+        ([(0, 1, 0.5)], (10, 0), (3, 0.5)),
+        ([(1, 1, -1)], (-10, -3), (-2, 1)),
+        # infeasible, every row reachable in the box: u0, u1 >= 0 with u0 + u1 <= -1; an empty strip 1 <= u0 <= 1 - 1e-6
+        ([(1, 0, 0), (0, 1, 0), (-1, -1, 1)], (0.5, 0.5), None),
+        ([(1, 0, 1), (-1, 0, -1 + 1e-6)], (0, 0), None),
+        # a strip empty by less than the tolerance counts as feasible
+        ([(1, 0, 1), (-1, 0, -1 + 1e-10)], (0, 0), (1, 0)),
+    ],
+)
+def test_fast_backend_on_degenerate_problems(rows, u_ref, expected):
+    matrix, rhs = unit_rows(rows)
+    solution = ExactQP().solve(matrix, rhs, LOW, HIGH, np.array(u_ref, dtype=float))
+    if expected is None:
+        assert solution.status == "infeasible" and solution.u is None, solution
+    else:
+        assert solution.status == "optimal", solution
+        np.testing.assert_allclose(solution.u, expected, atol=1e-9)
+
+
+@pytest.mark.parametrize("angle", [1e-2, 1e-4, 1e-7, 1e-13])
+def test_fast_backend_on_nearly_parallel_rows(angle):
+    """
+    ``(cos e, +-sin e) u >= 1``: the optimum from the origin is their vertex ``(1 / cos e, 0)``. Below
+    ``sin^2 e = tol / 2`` the projection onto either row, ``(cos e, +-sin e)``, meets the other within the tolerance.
+    """
+    matrix = np.array([[np.cos(angle), np.sin(angle)], [np.cos(angle), -np.sin(angle)]])
+    solution = ExactQP().solve(matrix, np.ones(2), LOW, HIGH, np.zeros(2))
+    assert solution.status == "optimal"
+    assert row_violation(matrix, np.ones(2), solution.u) <= FEASIBILITY_TOL
+    atol = 1e-9 if 2 * np.sin(angle) ** 2 > FEASIBILITY_TOL else 1e-9 + angle
+    np.testing.assert_allclose(solution.u, [1 / np.cos(angle), 0.0], atol=atol)
+
+
+def exact_distance(matrix: np.ndarray, rhs: np.ndarray, u_ref: np.ndarray, relax: float) -> Fraction | None:
+    """
+    ``|u* - u_ref|^2`` of the QP with the rows (box included) relaxed by ``relax``, in rational arithmetic (None if
+    infeasible): the nearest feasible one of ``u_ref``, its projections onto the rows and the vertices of two rows.
+    """
+    g = [(Fraction(a), Fraction(b)) for a, b in np.concatenate([matrix, np.eye(2), -np.eye(2)]).tolist()]
+    c = [Fraction(v) - Fraction(relax) for v in np.concatenate([rhs, LOW, -HIGH]).tolist()]
+    ref = [Fraction(v) for v in u_ref.tolist()]
+    candidates = [tuple(ref)]
+    for (a, b), ci in zip(g, c, strict=True):
+        if a or b:
+            k = (ci - a * ref[0] - b * ref[1]) / (a * a + b * b)
+            candidates.append((ref[0] + k * a, ref[1] + k * b))
+    for i, ((ai, bi), ci) in enumerate(zip(g, c, strict=True)):
+        for (aj, bj), cj in zip(g[:i], c[:i], strict=True):
+            if det := ai * bj - bi * aj:
+                candidates.append(((ci * bj - cj * bi) / det, (ai * cj - aj * ci) / det))
+    feasible = [u for u in candidates if all(a * u[0] + b * u[1] >= ci for (a, b), ci in zip(g, c, strict=True))]
+    return min(((u[0] - ref[0]) ** 2 + (u[1] - ref[1]) ** 2 for u in feasible), default=None)
+
+
+def degenerate_problem(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rows through one point (a box corner or inside), some in nearly antiparallel pairs (1e-9 to 1e-6 rad off),
+    some zero, half of them with b moved by +-1e-10 to 1e-8."""
+    point = [LOW, HIGH, np.array([LOW[0], HIGH[1]]), rng.uniform(LOW, HIGH)][rng.integers(4)]
+    n_pairs, n_single = int(rng.integers(0, 3)), int(rng.integers(1, 3))
+    theta = rng.uniform(0, 2 * np.pi, n_pairs + n_single)
+    turn = np.concatenate([theta[:n_pairs] + np.pi + 10.0 ** rng.uniform(-9, -6, n_pairs), theta])
+    matrix = np.column_stack([np.cos(turn), np.sin(turn)])
+    matrix[rng.random(len(matrix)) < 0.1] = 0.0
+    shift = rng.choice([-1.0, 1.0], len(matrix)) * 10.0 ** rng.uniform(-10, -8, len(matrix)) * (rng.random(len(matrix)) < 0.5)
+    matrix, rhs, _ = normalize_rows(matrix, matrix @ point + shift)
+    return matrix, rhs, rng.uniform(LOW - 2.0, HIGH + 2.0)
+
+
+def test_fast_backend_matches_exact_arithmetic_on_degenerate_problems():
+    """
+    Feasible (exactly): optimal within the tolerance and no farther than the exact optimum; infeasible even with
+    the rows relaxed by the tolerance: infeasible; in between, either. Covers the line search.
+    """
+    rng = np.random.default_rng(3)
+    backend, seen = ExactQP(), set()
+    for _ in range(300):
+        matrix, rhs, u_ref = degenerate_problem(rng)
+        solution = backend.solve(matrix, rhs, LOW, HIGH, u_ref)
+        exact, relaxed = exact_distance(matrix, rhs, u_ref, 0.0), exact_distance(matrix, rhs, u_ref, FEASIBILITY_TOL)
+        seen.add(solution.raw_status)
+        if relaxed is None:
+            assert solution.status == "infeasible", solution
+        if exact is not None:
+            assert solution.status == "optimal", solution
+        if solution.status == "optimal":
+            assert row_violation(matrix, rhs, solution.u) <= FEASIBILITY_TOL
+            assert np.all(solution.u >= LOW - FEASIBILITY_TOL) and np.all(solution.u <= HIGH + FEASIBILITY_TOL)
+            distance = float(np.sum((solution.u - u_ref) ** 2))
+            assert float(relaxed) * (1 - 1e-9) - 1e-12 <= distance
+            if exact is not None:
+                assert distance <= float(exact) * (1 + 1e-6) + 1e-9
+    assert {"line search", "line search: no feasible point", "rows inconsistent", "two active rows"} <= seen, seen
+
+
+def test_line_search_alone_agrees_with_the_active_set_method(monkeypatch):
+    """With no steps for the dual active-set method, the line search decides every problem: the same answers."""
+    rng = np.random.default_rng(4)
+    problems = [random_feasible_problem(rng, int(rng.integers(1, 31))) for _ in range(150)]
+    problems += [
+        (*normalize_rows(rng.normal(size=(n, 2)), rng.normal(0.0, 1.5, n))[:2], rng.uniform(LOW - 2, HIGH + 2))
+        for n in range(1, 50)
+    ]
+    expected = [ExactQP().solve(matrix, rhs, LOW, HIGH, u_ref) for matrix, rhs, u_ref in problems]
+    monkeypatch.setattr(qp, "_MAX_STEPS_PER_ROW", 0)
+    for (matrix, rhs, u_ref), reference in zip(problems, expected, strict=True):
+        solution = ExactQP().solve(matrix, rhs, LOW, HIGH, u_ref)
+        assert solution.status == reference.status, (solution, reference)
+        assert solution.raw_status.startswith("line search") or reference.raw_status == "unconstrained"
+        if solution.status == "optimal":
+            np.testing.assert_allclose(solution.u, reference.u, atol=1e-9)
+
+
 def test_soft_problem_is_always_solved_within_the_box():
     matrix, rhs, _ = normalize_rows(np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0]]), np.array([1.0, 0.0, 5.0]))
     solution = CvxpyQP(n_rows=3).solve_soft(matrix, rhs, LOW, HIGH, np.array([2.0, 0.0]))
@@ -59,31 +203,83 @@ def test_soft_problem_is_always_solved_within_the_box():
 
 
 def test_cvxpy_statuses_are_mapped(monkeypatch):
+    import clarabel
+    import cvxpy as cp
+
     backend = CvxpyQP(n_rows=2)
     matrix, rhs, _ = normalize_rows(np.array([[1.0, 1.0]]), np.array([0.5]))
     backend.solve(matrix, rhs, LOW, HIGH, np.zeros(2))  # builds the problems
-    problem = backend._problems["hard"]
-    for raw, expected in [
-        ("optimal_inaccurate", "inaccurate"),
-        ("infeasible_inaccurate", "infeasible"),
-        ("user_limit", "failed"),
-        ("solver_error", "failed"),
-        ("unbounded", "failed"),
+    real_solver = clarabel.DefaultSolver
+
+    class RelabelledSolver:
+        """Clarabel, whose solution is reported under the class's ``status``."""
+
+        status = "Solved"
+
+        def __init__(self, *args):
+            self.solution = real_solver(*args).solve()
+
+        def solve(self):
+            return self
+
+        def __getattr__(self, name):
+            return getattr(self.solution, name)
+
+    monkeypatch.setattr(clarabel, "DefaultSolver", RelabelledSolver)
+    # Clarabel status -> cvxpy's (the raw status) -> ours
+    for clarabel_status, raw, expected in [
+        ("AlmostSolved", "optimal_inaccurate", "inaccurate"),
+        ("AlmostPrimalInfeasible", "infeasible_inaccurate", "infeasible"),
+        ("MaxIterations", "user_limit", "failed"),
+        ("NumericalError", "solver_error", "failed"),
+        ("DualInfeasible", "unbounded", "failed"),
     ]:
-        monkeypatch.setattr(type(problem), "status", property(lambda self, raw=raw: raw))
+        RelabelledSolver.status = clarabel_status
         solution = backend.solve(matrix, rhs, LOW, HIGH, np.zeros(2))
         assert solution.status == expected and solution.raw_status == raw
         assert (solution.u is None) == (expected not in ("optimal", "inaccurate"))
-    monkeypatch.undo()
-
-    import cvxpy as cp
 
     def raise_error(*args, **kwargs):
         raise cp.error.SolverError("boom")
 
-    monkeypatch.setattr(type(problem), "solve", raise_error)
+    monkeypatch.setattr(clarabel, "DefaultSolver", raise_error)
     solution = backend.solve(matrix, rhs, LOW, HIGH, np.zeros(2))
     assert solution.status == "failed" and "boom" in solution.raw_status
+    monkeypatch.undo()
+    nan_rhs = np.array([np.nan])
+    assert backend.solve(matrix, nan_rhs, LOW, HIGH, np.zeros(2)).status == "failed"  # Clarabel: NumericalError
+
+
+@pytest.mark.parametrize("options", [{}, dict(tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10, tol_ktratio=1e-8)])
+def test_cvxpy_backend_gives_what_problem_solve_gives(options):
+    """The back-end bypasses ``Problem.solve`` with cvxpy's own Clarabel data: same status, bit-identical solution."""
+    import cvxpy as cp
+
+    rng = np.random.default_rng(2)
+    backend = CvxpyQP(n_rows=30, solver_options=options)
+    seen = set()
+    for i in range(200):
+        n_rows = int(rng.integers(1, 31))
+        if i % 4 < 2:
+            matrix, rhs, u_ref = random_feasible_problem(rng, n_rows)
+        else:
+            matrix, rhs, _ = normalize_rows(rng.normal(size=(n_rows, 2)), rng.normal(0.0, 1.5, size=n_rows))
+            u_ref = rng.uniform(LOW - 2.0, HIGH + 2.0)
+        kind = ("hard", "soft")[i % 2]
+        solution = (backend.solve, backend.solve_soft)[i % 2](matrix, rhs, LOW, HIGH, u_ref)
+        compiled = backend._problems[kind]
+        padded_a, padded_b = np.zeros((30, 2)), np.full(30, -1.0)
+        padded_a[:n_rows], padded_b[:n_rows] = matrix, rhs
+        for name, value in zip(("matrix", "rhs", "u_ref", "low", "high"), (padded_a, padded_b, u_ref, LOW, HIGH), strict=True):
+            compiled.parameters[name].value = value
+        compiled.problem.solve(solver=cp.CLARABEL, warm_start=False, **options)
+        assert solution.raw_status == compiled.problem.status
+        if solution.u is None:
+            assert solution.status == "infeasible"
+        else:
+            np.testing.assert_array_equal(solution.u, compiled.variable.value)
+        seen.add((kind, solution.status))
+    assert seen == {("hard", "optimal"), ("hard", "infeasible"), ("soft", "optimal")}
 
 
 def test_cvxpy_backend_pickles_without_its_problem():

@@ -15,6 +15,14 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_usdc import DSAC, USDC
 from sb3_usdc.common.buffers import BootstrapReplayBuffer, DictBootstrapReplayBuffer
+from sb3_usdc.common.quantiles import member_cvar
+from sb3_usdc.common.uncertainty import (
+    RunningBuffer,
+    UncertaintyTracker,
+    aleatoric_uncertainty,
+    epistemic_uncertainty,
+    joint_uncertainty,
+)
 
 SMALL = dict(learning_starts=20, batch_size=16, buffer_size=500, policy_kwargs=dict(net_arch=[16, 16]), seed=0)
 
@@ -190,6 +198,59 @@ def test_predict_uncertainty_shapes_and_running_percentile():
     again = copy.evaluate(obs[0], np.zeros((2, 1)))
     assert again.cvar.shape == (2, 3)
     assert np.allclose(again.cvar[0], model.predict_uncertainty(obs[:1], np.zeros((1, 1))).cvar[0], atol=1e-5)
+
+
+def test_estimator_matches_the_torch_formulas():
+    """
+    The estimator (statistics in numpy after one copy of the quantiles, CVaR weights and running statistics computed
+    once) against E15 and E20-E22 in torch on the critic's quantiles, with statistics computed afresh.
+    """
+    model = small_usdc(prior_scale=1.0)
+    model.learn(50)  # fills the running buffers
+    rng = np.random.default_rng(0)
+    obs = np.stack([model.observation_space.sample() for _ in range(6)])
+    actions = rng.uniform(-2.0, 2.0, size=(6, 1)).astype(np.float32)
+    estimate = model.uncertainty_estimator().evaluate_batch(obs, actions)
+    with th.no_grad():
+        quantiles = model.critic(th.as_tensor(obs), th.as_tensor(model.policy.scale_action(actions)))
+    cvar = member_cvar(quantiles, model.cvar_beta)
+    sigma_eu, sigma_au = epistemic_uncertainty(cvar).numpy(), aleatoric_uncertainty(quantiles).numpy()
+    tracker = model.uncertainty_tracker
+    au, eu, ju = tracker.au.filled, tracker.eu.filled, tracker.ju.filled
+    sigma_ju = joint_uncertainty(sigma_au, sigma_eu, (au.mean(), au.std()), (eu.mean(), eu.std()))
+    np.testing.assert_allclose(estimate.cvar, cvar.numpy(), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(estimate.sigma_eu, sigma_eu, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(estimate.sigma_au, sigma_au, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(estimate.sigma_ju, sigma_ju, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(estimate.ju_percentile, np.mean(ju[None] <= estimate.sigma_ju[:, None], axis=1))
+    # one observation and K actions: the same as the batch of K copies
+    single = model.uncertainty_estimator().evaluate(obs[2], actions[:3])
+    batch = model.uncertainty_estimator().evaluate_batch(obs[[2, 2, 2]], actions[:3])
+    for name in ("cvar", "sigma_eu", "sigma_au", "sigma_ju", "ju_percentile"):
+        np.testing.assert_array_equal(getattr(single, name), getattr(batch, name))
+    # Dict observations go through the policy's obs_to_tensor
+    model = USDC("MultiInputPolicy", DictObsEnv(), n_critics=2, n_quantiles=4, **SMALL)
+    obs = model.observation_space.sample()
+    single = model.uncertainty_estimator().evaluate(obs, actions[:2].repeat(2, axis=1))
+    with th.no_grad():
+        obs_tensor = {key: th.as_tensor(value[None]).repeat(2, 1) for key, value in obs.items()}
+        quantiles = model.critic(obs_tensor, th.as_tensor(model.policy.scale_action(actions[:2].repeat(2, axis=1))))
+    np.testing.assert_allclose(single.cvar, member_cvar(quantiles, model.cvar_beta).numpy(), rtol=1e-5, atol=1e-6)
+
+
+def test_running_statistics_follow_every_update():
+    tracker = UncertaintyTracker(5)
+    rng = np.random.default_rng(0)
+    for size in (1, 1, 3, 4, 1):
+        tracker.update(rng.uniform(size=size), rng.uniform(size=size))
+        for buffer in (tracker.au, tracker.eu):
+            data = buffer.filled
+            expected = (data.mean(), data.std()) if len(data) > 1 else (0.0, float("inf"))
+            assert buffer.stats() == pytest.approx(expected, rel=1e-12)
+    # a buffer pickled before the statistics were cached has no cache of its own
+    old = RunningBuffer.__new__(RunningBuffer)
+    old.__dict__.update({key: value for key, value in tracker.au.__dict__.items() if key != "_stats_cache"})
+    assert old.stats() == pytest.approx((tracker.au.filled.mean(), tracker.au.filled.std()), rel=1e-12)
 
 
 def test_executed_action_replaces_policy_action():

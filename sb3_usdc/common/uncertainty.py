@@ -1,6 +1,7 @@
 """Epistemic, aleatoric and joint uncertainty of an ensemble of quantile critics (paper E20-E22).
 
-Pure functions work on torch tensors of per-member quantiles shaped ``(batch, n_critics, n_quantiles)``;
+Pure functions work on per-member quantiles shaped ``(batch, n_critics, n_quantiles)`` (torch tensors, or numpy
+arrays where noted);
 :class:`UncertaintyTracker` keeps the running buffers of the last ``M`` values that E22 normalises with and
 that the critic vote (E31) takes its percentile from; :class:`UncertaintyEstimator` is the small, picklable
 object the safety filter calls (it is what :class:`~sb3_usdc.usdc.USDC` hands to every wrapped environment).
@@ -9,35 +10,43 @@ object the safety filter calls (it is what :class:`~sb3_usdc.usdc.USDC` hands to
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.preprocessing import is_image_space
 
-from sb3_usdc.common.quantiles import member_cvar
+from sb3_usdc.common.quantiles import cvar_weights
 
 if TYPE_CHECKING:
     from sb3_usdc.usdc.policies import USDCPolicy
 
+ArrayT = TypeVar("ArrayT", th.Tensor, np.ndarray)
 
-def epistemic_uncertainty(cvar: th.Tensor) -> th.Tensor:
+
+def epistemic_uncertainty(cvar: ArrayT) -> ArrayT:
     """
     sigma_EU (E20): standard deviation over ensemble members of each member's CVaR.
 
-    :param cvar: per-member CVaR, shape (..., n_critics)
-    :return: shape (...,); the population standard deviation (0 when all members agree)
+    :param cvar: per-member CVaR, shape (..., n_critics): a torch tensor or a numpy array
+    :return: shape (...,), same type; the population standard deviation (0 when all members agree)
     """
+    if isinstance(cvar, np.ndarray):
+        return cvar.std(axis=-1)
     return cvar.var(dim=-1, unbiased=False).sqrt()
 
 
-def aleatoric_uncertainty(quantiles: th.Tensor) -> th.Tensor:
+def aleatoric_uncertainty(quantiles: ArrayT) -> ArrayT:
     """
     sigma_AU (E21): mean over members of the standard deviation of each member's return distribution.
 
     :param quantiles: per-member quantiles at the fixed midpoints, shape (..., n_critics, n_quantiles)
-        (equal probability mass ``1 / n_quantiles`` each)
-    :return: shape (...,)
+        (equal probability mass ``1 / n_quantiles`` each): a torch tensor or a numpy array
+    :return: shape (...,), same type
     """
+    if isinstance(quantiles, np.ndarray):
+        return quantiles.std(axis=-1).mean(axis=-1)
     return quantiles.var(dim=-1, unbiased=False).sqrt().mean(dim=-1)
 
 
@@ -79,6 +88,10 @@ class RunningBuffer:
     :param size: capacity ``M``
     """
 
+    # (count, stats()) of the last statistics computed: the values change only in add(), which increments count (a
+    # class default, so buffers pickled before the cache existed load with an empty one)
+    _stats_cache: tuple[int, tuple[float, float]] = (-1, (0.0, float("inf")))
+
     def __init__(self, size: int):
         if size < 1:
             raise ValueError(f"RunningBuffer size must be >= 1, got {size}")
@@ -110,11 +123,12 @@ class RunningBuffer:
             self.count += 1
 
     def stats(self) -> tuple[float, float]:
-        """(mean, std) of the stored values; (0, inf) with fewer than two values."""
-        if len(self) < 2:
-            return 0.0, float("inf")
-        data = self._unordered
-        return float(data.mean()), float(data.std())
+        """(mean, std) of the stored values; (0, inf) with fewer than two values. Kept until the next :meth:`add`."""
+        if self._stats_cache[0] != self.count:
+            data = self._unordered
+            stats = (float(data.mean()), float(data.std())) if len(data) >= 2 else (0.0, float("inf"))
+            self._stats_cache = (self.count, stats)
+        return self._stats_cache[1]
 
     def percentile(self, x: np.ndarray) -> np.ndarray:
         """
@@ -126,7 +140,7 @@ class RunningBuffer:
         if len(self) == 0:
             return np.full(x.shape, 0.5)
         data = self._unordered
-        return np.count_nonzero(data <= x[:, None], axis=1) / len(data)
+        return (data <= x[:, None]).sum(axis=1) / len(data)
 
 
 class UncertaintyTracker:
@@ -146,11 +160,16 @@ class UncertaintyTracker:
         return joint_uncertainty(sigma_au, sigma_eu, self.au.stats(), self.eu.stats())
 
     def update(self, sigma_au: np.ndarray, sigma_eu: np.ndarray) -> np.ndarray:
-        """Compute sigma_JU with the current statistics, then add all three signals to their buffers."""
+        """
+        Compute sigma_JU with the current statistics, then add all three signals to their buffers and compute the
+        new statistics (here, once per update, rather than in the safety filter's next evaluation).
+        """
         sigma_ju = self.joint(sigma_au, sigma_eu)
         self.au.add(sigma_au)
         self.eu.add(sigma_eu)
         self.ju.add(sigma_ju)
+        for buffer in (self.au, self.eu):
+            buffer.stats()
         return sigma_ju
 
 
@@ -181,6 +200,10 @@ class UncertaintyEstimator:
     running uncertainty buffers. It is picklable (torch modules and numpy arrays only), so it can be sent to the
     workers of a ``SubprocVecEnv``; build it with :meth:`sb3_usdc.usdc.USDC.uncertainty_estimator`.
 
+    The policy's device and the CVaR weights of its critic are looked up once, here (build a new estimator for a
+    policy moved to another device). The critic runs in torch; everything after it in numpy (float64), from one
+    device-to-host copy of the quantiles (small numpy operations cost less than small torch ones).
+
     :param policy: a :class:`~sb3_usdc.usdc.policies.USDCPolicy` (or a copy of one)
     :param tracker: the running buffers
     :param cvar_beta: CVaR level beta
@@ -190,30 +213,42 @@ class UncertaintyEstimator:
         self.policy = policy
         self.tracker = tracker
         self.cvar_beta = cvar_beta
+        self.device = policy.device
+        self.cvar_weights = cvar_weights(policy.critic.n_quantiles, cvar_beta).numpy().astype(np.float64)
+        space = policy.observation_space
+        self._box_shape = space.shape if isinstance(space, spaces.Box) and not is_image_space(space) else None
 
-    @th.no_grad()
+    def _obs_tensor(self, observations: Any) -> th.Tensor | dict[str, th.Tensor]:
+        """
+        A batch of observations as the critic takes it: a batch of plain Box observations goes to the device as it
+        is (as ``policy.obs_to_tensor`` does, less its lookup of the device); anything else through
+        ``policy.obs_to_tensor``.
+        """
+        if self._box_shape is not None and isinstance(observations, np.ndarray) and observations.shape[1:] == self._box_shape:
+            return th.as_tensor(observations, device=self.device)
+        return self.policy.obs_to_tensor(observations)[0]
+
+    @th.inference_mode()
     def quantiles(self, observations: Any, actions: np.ndarray) -> th.Tensor:
         """
-        Per-member quantiles for a batch of observations and env-space actions.
+        Per-member quantiles for a batch of observations and env-space actions (an inference tensor: no autograd).
 
         :param observations: a batch of observations (as a VecEnv returns them)
         :param actions: env-space actions, shape (K, action_dim)
         :return: shape (K, n_critics, n_quantiles)
         """
-        obs_tensor, _ = self.policy.obs_to_tensor(observations)
         scaled = self.policy.scale_action(np.asarray(actions, dtype=np.float32).reshape(len(actions), -1))
-        act_tensor = th.as_tensor(scaled, device=self.policy.device, dtype=th.float32)
-        return self.policy.critic(obs_tensor, act_tensor)
+        return self.policy.critic(self._obs_tensor(observations), th.as_tensor(scaled, device=self.device, dtype=th.float32))
 
     def evaluate_batch(self, observations: Any, actions: np.ndarray) -> UncertaintyEstimate:
         """Uncertainty of K (observation, action) pairs given as a batch of K observations and K actions."""
-        quantiles = self.quantiles(observations, actions)
-        cvar = member_cvar(quantiles, self.cvar_beta)
-        sigma_eu = epistemic_uncertainty(cvar).cpu().numpy().astype(np.float64)
-        sigma_au = aleatoric_uncertainty(quantiles).cpu().numpy().astype(np.float64)
+        quantiles = self.quantiles(observations, actions).cpu().numpy().astype(np.float64)
+        cvar = quantiles @ self.cvar_weights  # member_cvar (E15) with the weights of __init__
+        sigma_eu = epistemic_uncertainty(cvar)
+        sigma_au = aleatoric_uncertainty(quantiles)
         sigma_ju = self.tracker.joint(sigma_au, sigma_eu)
         return UncertaintyEstimate(
-            cvar=cvar.cpu().numpy().astype(np.float64),
+            cvar=cvar,
             sigma_eu=sigma_eu,
             sigma_au=sigma_au,
             sigma_ju=sigma_ju,

@@ -104,7 +104,7 @@ def select_pairs(
     obs_gap = np.linalg.norm(centers[:, None, :] - obs[None, :, :], axis=-1) - (scene.ego_radius + scene.obstacle_radii)
     chosen_obs = np.argsort(obs_gap.min(axis=0), kind="stable")[:n_obstacles] if len(obs) else np.zeros(0, dtype=int)
     obs_idx = np.repeat(chosen_obs, n_circles)
-    obs_circle = np.tile(np.arange(n_circles), len(chosen_obs))
+    obs_circle = np.arange(len(obs_idx)) % n_circles
 
     bnd = scene.boundary_points
     bnd_vec = centers[:, None, :] - bnd[None, :, :]  # (3, B, 2)
@@ -151,14 +151,14 @@ def boundary_normals(
     :return: shape (B, 2)
     """
     n_points = len(points)
-    towards_ego = to_circles[np.argmin(distances, axis=0), np.arange(n_points)]  # (B, 2)
-    normals = towards_ego / np.maximum(np.linalg.norm(towards_ego, axis=1, keepdims=True), 1e-12)
+    towards_ego = to_circles[np.argmin(distances, axis=0), np.arange(n_points)]  # (B, 2), of length distances.min(0)
+    normals = towards_ego / np.maximum(distances.min(axis=0), 1e-12)[:, None]
     if n_points < 2:
         return normals
     gaps = np.linalg.norm(points[:, None, :] - points[None, :, :], axis=-1)
     gaps[gaps < duplicate_radius] = np.inf  # the point itself and its duplicates
     neighbour = np.argmin(gaps, axis=1)
-    has_neighbour = gaps[np.arange(n_points), neighbour] <= neighbour_radius
+    has_neighbour = gaps.min(axis=1) <= neighbour_radius
     tangent = points[neighbour] - points
     perpendicular = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
     perpendicular /= np.maximum(np.linalg.norm(perpendicular, axis=1, keepdims=True), 1e-12)
@@ -190,42 +190,45 @@ def barrier_values(state: np.ndarray, pairs: BarrierPairs) -> np.ndarray:
     return h - pairs.radii**2
 
 
-def _terms(state: np.ndarray, pairs: BarrierPairs, action: np.ndarray, wheelbase: float) -> dict[str, np.ndarray]:
-    """
-    The pieces of ``h_dot = 2 w . r_dot`` and ``h_ddot = 2 Q + 2 w . r_ddot`` (module docstring) and their
-    derivatives in ``a`` and ``kappa``.
+def _monomials(a: float, kappa: float) -> np.ndarray:
+    """``[1, a, kappa, a kappa, kappa^2]``: the terms of the polynomials of :func:`_derivative_polynomials`."""
+    return np.array([1.0, a, kappa, a * kappa, kappa * kappa])
 
-    Point pairs: ``w = r``, ``Q = |r_dot|^2``. Half-plane pairs (``s = nu . r``, ``nu`` fixed over the step):
-    ``h = s |s| - R^2``, ``w = |s| nu``, ``Q = sign(s) (nu . r_dot)^2``. Also returns ``h`` itself.
+
+def _derivative_polynomials(state: np.ndarray, pairs: BarrierPairs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """
-    _, _, v, _ = state
-    a, kappa = action[0], action[1] / wheelbase
+    ``h``, and ``h_dot`` and ``h_ddot`` as polynomials in ``a`` and ``kappa`` (module docstring): their coefficients
+    of :func:`_monomials`, one row per pair.
+
+    ``h_dot = 2 w . r_dot`` and ``h_ddot = 2 Q + 2 w . r_ddot`` with, for point pairs, ``w = r`` and
+    ``Q = |r_dot|^2``; for half-plane pairs (``s = nu . r``, ``nu`` fixed over the step, ``h = s |s| - R^2``),
+    ``w = |s| nu`` and ``Q = sign(s) (nu . r_dot)^2``. ``Q = Q_0 + Q_1 kappa + Q_2 kappa^2``.
+
+    :return: ``h`` shape (k,), the coefficients of ``h_dot`` and of ``h_ddot``, shape (k, 5) each
+    """
+    v = state[2]
     r, e, n = _relative(state, pairs)
     d = pairs.offsets
+    dv = d * v
     q = v * e - pairs.velocities
-    dvk = d * v * kappa
-    q_n = q @ n
     h = np.einsum("ki,ki->k", r, r)
     w = r
-    quad = np.einsum("ki,ki->k", q, q) + 2.0 * dvk * q_n + dvk**2
-    d_quad = 2.0 * d * v * q_n + 2.0 * d * dvk * v
+    q_n = q @ n
+    quad = [np.einsum("ki,ki->k", q, q), 2.0 * dv * q_n, dv * dv]
     if pairs.normals is not None and pairs.half_plane.any():
         hp = pairs.half_plane
         s = np.einsum("ki,ki->k", pairs.normals, r)
         h = np.where(hp, s * np.abs(s), h)
         w = np.where(hp[:, None], np.abs(s)[:, None] * pairs.normals, r)
-        nu_r_dot = np.einsum("ki,ki->k", pairs.normals, q) + dvk * (pairs.normals @ n)
-        quad = np.where(hp, np.sign(s) * nu_r_dot**2, quad)
-        d_quad = np.where(hp, 2.0 * np.sign(s) * nu_r_dot * d * v * (pairs.normals @ n), d_quad)
+        # Q = sign(s) (nu . r_dot)^2 with nu . r_dot = nu.q + d v kappa nu.n
+        sign, nu_q, dv_nu_n = np.sign(s), np.einsum("ki,ki->k", pairs.normals, q), dv * (pairs.normals @ n)
+        half_plane_quad = (nu_q * nu_q, 2.0 * nu_q * dv_nu_n, dv_nu_n * dv_nu_n)
+        quad = [np.where(hp, sign * term, point) for term, point in zip(half_plane_quad, quad, strict=True)]
     w_q, w_n, w_e = np.einsum("ki,ki->k", w, q), w @ n, w @ e
-    return {
-        "h": h - pairs.radii**2,
-        "h_dot": 2.0 * (w_q + dvk * w_n),
-        "h_ddot": 2.0 * quad + 2.0 * (a * w_e + v**2 * kappa * w_n + d * a * kappa * w_n - d * v**2 * kappa**2 * w_e),
-        "dh_dot_dkappa": 2.0 * d * v * w_n,
-        "dh_ddot_da": 2.0 * (w_e + d * kappa * w_n),
-        "dh_ddot_dkappa": 2.0 * d_quad + 2.0 * (v**2 * w_n + d * a * w_n - 2.0 * d * v**2 * kappa * w_e),
-    }
+    zero = np.zeros_like(h)
+    h_dot = np.stack([2.0 * w_q, zero, 2.0 * dv * w_n, zero, zero], axis=1)
+    h_ddot = 2.0 * np.stack([quad[0], w_e, quad[1] + v * v * w_n, d * w_n, quad[2] - dv * v * w_e], axis=1)
+    return h - pairs.radii**2, h_dot, h_ddot
 
 
 def barrier_derivatives(
@@ -245,8 +248,64 @@ def barrier_derivatives(
     :param wheelbase: ``L``
     :return: three arrays of shape (k,)
     """
-    terms = _terms(state, pairs, action, wheelbase)
-    return terms["h"], terms["h_dot"], terms["h_ddot"]
+    h, h_dot, h_ddot = _derivative_polynomials(state, pairs)
+    monomials = _monomials(action[0], action[1] / wheelbase)
+    return h, h_dot @ monomials, h_ddot @ monomials
+
+
+@dataclass(frozen=True)
+class TTCBFRows:
+    """
+    The TTCBF condition (E25, r = 2, ``alpha(h) = decay * h``) of every pair in one state, without margin:
+    ``g(u) = dt h_dot(u) + dt^2 / 2 h_ddot(u) + decay h``, a quadratic polynomial in ``u = [a_lon, t]`` with
+    ``t = tan(delta_f)``, kept as its coefficients of ``[1, a, t, a t, t^2]``. Build it with :func:`ttcbf_rows`: all
+    the geometry is done there, once per state; evaluating ``g``, its gradient or its linearisation is a few
+    operations.
+
+    :param h: barrier values ``h`` now, shape (k,)
+    :param coefficients: coefficients of ``g``, shape (k, 5)
+    """
+
+    h: np.ndarray
+    coefficients: np.ndarray
+
+    def values(self, action: np.ndarray) -> np.ndarray:
+        """``g(u)`` at ``action = [a_lon, tan(delta_f)]``, shape (k,)."""
+        return self.coefficients @ _monomials(action[0], action[1])
+
+    def gradients(self, action: np.ndarray) -> np.ndarray:
+        """Gradient of ``g`` w.r.t. ``u = [a_lon, tan(delta_f)]`` at ``action``, shape (k, 2)."""
+        a, t = action[0], action[1]
+        return self.coefficients @ np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [t, a], [0.0, 2.0 * t]])
+
+    def linearize(self, nominal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """
+        Linear rows ``A u >= b`` of ``g(u) >= 0`` (E27): the first-order expansion of ``g`` around ``nominal``.
+
+        The margin ``W`` is added by the caller as ``b + W / |A_i|`` after :func:`normalize_rows`.
+
+        :return: ``A`` shape (k, 2), ``b`` shape (k,)
+        """
+        grad = self.gradients(nominal)
+        return grad, grad @ nominal - self.values(nominal)
+
+
+def ttcbf_rows(state: np.ndarray, pairs: BarrierPairs, wheelbase: float, dt: float, decay: float) -> TTCBFRows:
+    """
+    The TTCBF rows of ``pairs`` in ``state`` (:class:`TTCBFRows`).
+
+    :param state: ``[x, y, v, phi]``
+    :param pairs: the pairs
+    :param wheelbase: ``L`` (``kappa = t / L``)
+    :param dt: step ``dt``
+    :param decay: ``lambda`` of ``alpha(h) = lambda * h``
+    """
+    h, h_dot, h_ddot = _derivative_polynomials(state, pairs)
+    coefficients = dt * h_dot + (0.5 * dt**2) * h_ddot
+    coefficients[:, 0] += decay * h
+    # from the terms in kappa = t / L to those in t
+    coefficients *= np.array([1.0, 1.0, 1.0 / wheelbase, 1.0 / wheelbase, 1.0 / wheelbase**2])
+    return TTCBFRows(h, coefficients)
 
 
 def ttcbf_values(
@@ -257,8 +316,7 @@ def ttcbf_values(
 
     :return: ``g(u) = dt h_dot + dt^2 / 2 h_ddot + decay h``, shape (k,)
     """
-    terms = _terms(state, pairs, action, wheelbase)
-    return dt * terms["h_dot"] + 0.5 * dt**2 * terms["h_ddot"] + decay * terms["h"]
+    return ttcbf_rows(state, pairs, wheelbase, dt, decay).values(action)
 
 
 def ttcbf_gradients(state: np.ndarray, pairs: BarrierPairs, action: np.ndarray, wheelbase: float, dt: float) -> np.ndarray:
@@ -267,30 +325,19 @@ def ttcbf_gradients(state: np.ndarray, pairs: BarrierPairs, action: np.ndarray, 
 
     :return: shape (k, 2)
     """
-    terms = _terms(state, pairs, action, wheelbase)
-    return _gradient(terms, wheelbase, dt)
-
-
-def _gradient(terms: dict[str, np.ndarray], wheelbase: float, dt: float) -> np.ndarray:
-    grad_a = 0.5 * dt**2 * terms["dh_ddot_da"]
-    grad_t = (dt * terms["dh_dot_dkappa"] + 0.5 * dt**2 * terms["dh_ddot_dkappa"]) / wheelbase
-    return np.stack([grad_a, grad_t], axis=1)
+    return ttcbf_rows(state, pairs, wheelbase, dt, 0.0).gradients(action)
 
 
 def linearize_rows(
     state: np.ndarray, pairs: BarrierPairs, nominal: np.ndarray, wheelbase: float, dt: float, decay: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """
-    Linear rows ``A u >= b`` of the TTCBF condition ``g(u) >= 0`` (E27) expanded around ``nominal``.
-
-    The margin ``W`` is added by the caller as ``b + W / |A_i|`` after :func:`normalize_rows`.
+    Linear rows ``A u >= b`` of the TTCBF condition ``g(u) >= 0`` (E27) expanded around ``nominal``
+    (:meth:`TTCBFRows.linearize`).
 
     :return: ``A`` shape (k, 2), ``b`` shape (k,)
     """
-    terms = _terms(state, pairs, nominal, wheelbase)
-    g0 = dt * terms["h_dot"] + 0.5 * dt**2 * terms["h_ddot"] + decay * terms["h"]
-    grad = _gradient(terms, wheelbase, dt)
-    return grad, grad @ nominal - g0
+    return ttcbf_rows(state, pairs, wheelbase, dt, decay).linearize(nominal)
 
 
 def normalize_rows(matrix: np.ndarray, rhs: np.ndarray, eps: float = 1e-12) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

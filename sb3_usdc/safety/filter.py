@@ -29,15 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sb3_usdc.safety.constraints import (
-    ROAD_MODELS,
-    barrier_values,
-    linearize_rows,
-    normalize_rows,
-    row_violation,
-    select_pairs,
-    ttcbf_values,
-)
+from sb3_usdc.safety.constraints import ROAD_MODELS, normalize_rows, row_violation, select_pairs, ttcbf_rows
 from sb3_usdc.safety.qp import BACKENDS, CvxpyQP, ExactSoftQP, QPSolution, make_backend
 from sb3_usdc.safety.scene import Scene
 
@@ -119,7 +111,7 @@ class SafetyFilter:
     :param constant_velocity: predict obstacles at constant velocity in ``h_dot``, ``h_ddot`` (False: static)
     :param road_model: road rows as ``"half_plane"`` barriers (default) or E24's fixed ``"point"``
         (:func:`~sb3_usdc.safety.constraints.barrier_derivatives`)
-    :param backend: hard-QP back-end, ``"fast"`` (exact enumeration) or ``"cvxpy"`` (Clarabel)
+    :param backend: hard-QP back-end, ``"fast"`` (exact dual active set, plain Python) or ``"cvxpy"`` (Clarabel)
     :param n_linearizations: linearisations of the offset-circle rows per step: 1 expands around the clipped
         ``u_RL``; each further one re-expands around the previous solution and solves again
     :param soft_penalty: ``rho`` of the soft stage
@@ -233,10 +225,10 @@ class SafetyFilter:
         pairs = select_pairs(scene, self.n_obstacles, self.n_boundary, self.constant_velocity, self.road_model)
         if len(pairs) == 0:
             return FilterResult(self._physical(target), "none", 0.0, float("inf"), 0.0, w_full, 0, float("inf"), [])
-        min_h = float(np.min(barrier_values(scene.ego_state, pairs)))
-        state, wheelbase, dt = scene.ego_state, scene.wheelbase, scene.dt
-        low, high = self.steering_limits(low, high, target, state[2], wheelbase)
-        matrix, rhs = linearize_rows(state, pairs, target, wheelbase, dt, self.decay)
+        rows = ttcbf_rows(scene.ego_state, pairs, scene.wheelbase, scene.dt, self.decay)
+        min_h = float(np.min(rows.h))
+        low, high = self.steering_limits(low, high, target, scene.ego_state[2], scene.wheelbase)
+        matrix, rhs = rows.linearize(target)
         residual = float(np.min(matrix @ target - rhs)) - w_full
         if residual >= 0.0:
             # exact check: at the nominal action the linearisation equals g(u), so no row binds
@@ -247,11 +239,11 @@ class SafetyFilter:
         iterates = []
         for iteration in range(self.n_linearizations):
             if iteration > 0:
-                matrix, rhs = linearize_rows(state, pairs, nominal, wheelbase, dt, self.decay)
+                matrix, rhs = rows.linearize(nominal)
             matrix, rhs, norms = normalize_rows(matrix, rhs)
             u, stage, margin, violation, spent = self._ladder(matrix, rhs, norms, low, high, target, w_full, w_plain, statuses)
             solve_time += spent
-            residual = float(np.min(ttcbf_values(state, pairs, u, wheelbase, dt, self.decay)) - margin)
+            residual = float(np.min(rows.values(u)) - margin)
             iterates.append((u, stage, margin, violation, residual))
             if stage not in ("hard", "relaxed") or np.max(np.abs(u - nominal)) <= 1e-9:
                 break
@@ -325,15 +317,25 @@ class SafetyFilter:
         if self._accept(solution, np.zeros((0, 2)), np.zeros(0), soft_low, soft_high):
             u = np.clip(solution.u, soft_low, soft_high)
             # certificate: the soft optimum cannot be worse than the two points we know (clipped u_RL, braking)
-            best_known = min(self._soft_objective(soft_matrix, soft_rhs, target, c) for c in (target, emergency))
-            if self._soft_objective(soft_matrix, soft_rhs, target, u) <= best_known + 1e-6 * (1.0 + abs(best_known)):
+            at_target, at_emergency, at_u = self._soft_objective(
+                soft_matrix, soft_rhs, target, np.stack([target, emergency, u])
+            )
+            best_known = min(at_target, at_emergency)
+            if at_u <= best_known + 1e-6 * (1.0 + abs(best_known)):
                 return u, "soft", w_plain, row_violation(matrix, plain, u), spent
             statuses.append("soft:rejected")
         return emergency, "emergency", w_plain, row_violation(matrix, plain, emergency), spent
 
-    def _soft_objective(self, matrix: np.ndarray, rhs: np.ndarray, target: np.ndarray, u: np.ndarray) -> float:
-        """``1/2 |u - u_RL|^2 + rho * sum_i max(0, b_i - A_i u)``: the objective of the soft stage."""
-        return float(0.5 * np.sum((u - target) ** 2) + self.soft_penalty * np.sum(np.maximum(rhs - matrix @ u, 0.0)))
+    def _soft_objective(self, matrix: np.ndarray, rhs: np.ndarray, target: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """
+        ``1/2 |u - u_RL|^2 + rho * sum_i max(0, b_i - A_i u)``, the objective of the soft stage, at every ``u`` of
+        ``points``.
+
+        :param points: shape (m, 2)
+        :return: shape (m,)
+        """
+        slack = np.maximum(rhs[:, None] - matrix @ points.T, 0.0)
+        return 0.5 * np.sum((points - target) ** 2, axis=1) + self.soft_penalty * np.sum(slack, axis=0)
 
     @staticmethod
     def emergency_action(low: np.ndarray, target: np.ndarray) -> np.ndarray:

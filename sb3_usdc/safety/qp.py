@@ -1,12 +1,14 @@
 """Back-ends for the safety QP (E28): ``min 1/2 |u - u_ref|^2  s.t.  A u >= b,  lo <= u <= hi`` with ``u`` in R^2.
 
-* :class:`ExactQP` (``"fast"``): exact active-set enumeration for two variables. The optimum of a strictly convex
-  QP is the projection of ``u_ref`` onto the affine hull of its active set, and in R^2 that set has at most two
-  linearly independent rows: ``u_ref`` itself, the projection onto one violated row, or a vertex of two rows. The
-  nearest feasible candidate is the optimum.
+* :class:`ExactQP` (``"fast"``): exact, in plain Python floats: the dual active-set method of Goldfarb and Idnani
+  (identity Hessian; in R^2 at most two rows are active and every step is closed form, one pass over the rows),
+  with an exact search over the lines of the violated rows where nearly parallel rows leave that method
+  inconclusive. Tens of microseconds for 20-30 rows.
 * :class:`CvxpyQP` (``"cvxpy"``, the reference): a cvxpy problem built once, lazily, with ``Parameter``s (one
-  (rows, 2) matrix parameter) and solved by Clarabel with ``warm_start=False``. It also holds the soft problem of
-  the infeasibility ladder (an L1 slack on every row, the box kept hard).
+  (rows, 2) matrix parameter), compiled once by cvxpy for Clarabel and solved by Clarabel with the compiled
+  parameter -> data map applied directly (:class:`_ParametricClarabel`: the data and solution of ``Problem.solve``
+  with ``warm_start=False``, without its ≈ 2.5 ms of per-call overhead). It also holds the soft problem of the
+  infeasibility ladder (an L1 slack on every row, the box kept hard).
 * :class:`ExactSoftQP`: the soft problem with the steering fixed, solved exactly in one variable (the fast
   back-end's soft stage).
 
@@ -18,6 +20,7 @@ The rows given to a back-end are expected to be normalised (unit-norm ``A_i``, s
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -44,29 +47,34 @@ class QPSolution:
     raw_status: str
 
 
-_BOX_ROWS = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+_PARALLEL = 1e-12  # |det(g_i, g_j)| of two unit rows at or below which they count as parallel
+_MAX_STEPS_PER_ROW = 2  # step budget of the dual active-set method per row, then the line search decides
 
 
 class ExactQP:
     """
-    Exact solver of the two-variable QP by active-set enumeration (see the module docstring).
+    Exact solver of the two-variable QP (E28) in plain Python floats: the dual active-set method of Goldfarb and
+    Idnani with the identity Hessian, and an exact search over the rows' lines where that method cannot conclude.
 
-    :param tol: feasibility tolerance on the normalised rows
+    The box is four more rows ``u >= lo``, ``-u >= -hi``. The method starts from the optimum of the box alone
+    (``u_ref`` clipped, the bounds it violates active) and repeatedly adds the most violated row ``p``: it moves
+    ``u`` along ``z = (I - N N^+) g_p`` (``N``: the active rows, at most two independent ones in R^2) and the
+    multipliers along ``r = N^+ g_p``, dropping an active row whose multiplier reaches zero first, until ``p``
+    holds. Every iterate solves the QP restricted to its active rows, so ``1/2 |u - u_ref|^2`` only grows and the
+    first iterate that meets every row (within ``tol``) is the optimum; a row that can be added neither by a primal
+    step (``z = 0``) nor by a dual one (no ``r_j > 0``) proves the problem infeasible. In R^2 each step is closed
+    form and costs one pass over the rows (0-6 steps on the scenes of ``benchmarks/qp_speed.py``).
+
+    Nearly parallel rows make the vertex of two of them ill-conditioned (its error grows as ``1 / det``); where the
+    infeasibility proof does not hold with the tolerance, or the steps run out, :meth:`_line_search` decides.
+
+    :param tol: feasibility tolerance on the normalised rows and the box
     """
 
     name = "fast"
 
     def __init__(self, tol: float = FEASIBILITY_TOL):
         self.tol = tol
-
-    def _nearest_feasible(
-        self, g: np.ndarray, c_tol: np.ndarray, candidates: np.ndarray, u_ref: np.ndarray
-    ) -> np.ndarray | None:
-        feasible = (candidates @ g.T >= c_tol).all(axis=1)
-        if not feasible.any():
-            return None
-        candidates = candidates[feasible]
-        return candidates[np.argmin(((candidates - u_ref) ** 2).sum(axis=1))]
 
     def solve(self, matrix: np.ndarray, rhs: np.ndarray, low: np.ndarray, high: np.ndarray, u_ref: np.ndarray) -> QPSolution:
         """
@@ -79,35 +87,144 @@ class ExactQP:
         :param u_ref: ``u_RL`` (2,)
         """
         start = time.perf_counter()
-        g = np.concatenate((matrix, _BOX_ROWS))
-        c = np.concatenate((rhs, low, -high))
-        slack = g @ u_ref - c
-        violated = np.flatnonzero(slack < -self.tol)
-        if len(violated) == 0:
+        tol = self.tol
+        lo0, lo1 = low.tolist()
+        hi0, hi1 = high.tolist()
+        x0, x1 = ref0, ref1 = u_ref.tolist()
+        n = len(rhs)
+        # rows g_i u >= c_i: A u >= b, then the box u_0 >= lo_0, u_1 >= lo_1, -u_0 >= -hi_0, -u_1 >= -hi_1
+        ax, ay = matrix.T.tolist()
+        gx = [*ax, 1.0, 0.0, -1.0, 0.0]
+        gy = [*ay, 0.0, 1.0, 0.0, -1.0]
+        c = [*rhs.tolist(), lo0, lo1, -hi0, -hi1]
+        # the optimum of the box alone, with multipliers u - u_ref = sum_j mult_j g_j (KKT of E28)
+        active: list[int] = []
+        mult: list[float] = []
+        if ref0 < lo0 - tol:
+            x0, active, mult = lo0, [n], [lo0 - ref0]
+        elif ref0 > hi0 + tol:
+            x0, active, mult = hi0, [n + 2], [ref0 - hi0]
+        if ref1 < lo1 - tol:
+            x1 = lo1
+            active.append(n + 1)
+            mult.append(lo1 - ref1)
+        elif ref1 > hi1 + tol:
+            x1 = hi1
+            active.append(n + 3)
+            mult.append(ref1 - hi1)
+        slack = [a * x0 + b * x1 - d for a, b, d in zip(gx, gy, c, strict=True)]
+        worst = min(slack)
+        if worst >= -tol and not active:
             return QPSolution(u_ref.copy(), "optimal", time.perf_counter() - start, "unconstrained")
-        # a row that no point of the box meets: infeasible without enumerating (the common infeasible case)
-        if np.any(rhs > np.maximum(matrix * low, matrix * high).sum(axis=1) + self.tol):
-            return QPSolution(None, "infeasible", time.perf_counter() - start, "row unreachable in the box")
-        c_tol = c - self.tol
-        # one active row: it must be violated by u_ref (KKT multiplier > 0); any feasible projection is optimal
-        # (a zero row projects to u_ref itself, which is infeasible)
-        projections = u_ref - slack[violated, None] * g[violated]
-        u = self._nearest_feasible(g, c_tol, projections, u_ref)
-        if u is not None:
-            return QPSolution(u, "optimal", time.perf_counter() - start, "one active row")
-        # two active rows: the optimum is a vertex, and one of its rows is violated by u_ref (if both held at u_ref,
-        # u* - u_ref = mu_i g_i + mu_j g_j with mu >= 0 would have a non-positive product with itself)
-        i = np.repeat(violated, len(c))
-        j = np.tile(np.arange(len(c)), len(violated))
-        gi, gj = g[i], g[j]
-        det = gi[:, 0] * gj[:, 1] - gi[:, 1] * gj[:, 0]
-        ok = np.abs(det) > 1e-12
-        gi, gj, ci, cj, det = gi[ok], gj[ok], c[i[ok]], c[j[ok]], det[ok]
-        vertices = np.stack([(ci * gj[:, 1] - cj * gi[:, 1]) / det, (gi[:, 0] * cj - gj[:, 0] * ci) / det], axis=1)
-        u = self._nearest_feasible(g, c_tol, vertices, u_ref)
-        if u is not None:
-            return QPSolution(u, "optimal", time.perf_counter() - start, "two active rows")
-        return QPSolution(None, "infeasible", time.perf_counter() - start, "no feasible vertex")
+        p, up = -1, 0.0  # the row being added and its multiplier
+        for _ in range(_MAX_STEPS_PER_ROW * (n + 4)):
+            if p < 0:
+                worst = min(slack)
+                if worst >= -tol:
+                    raw = "one active row" if len(active) == 1 else "two active rows"
+                    return QPSolution(np.array([x0, x1]), "optimal", time.perf_counter() - start, raw)
+                p, up = slack.index(worst), 0.0
+                # a row that no point of the box meets: infeasible at once (the common infeasible case)
+                if p < n and gx[p] * (hi0 if gx[p] > 0.0 else lo0) + gy[p] * (hi1 if gy[p] > 0.0 else lo1) < c[p] - tol:
+                    return QPSolution(None, "infeasible", time.perf_counter() - start, "row unreachable in the box")
+            px, py = gx[p], gy[p]
+            # primal direction z = (I - N N^+) g_p and dual direction r = N^+ g_p (unit rows: N^+ = N^T for one row)
+            if not active:
+                zx, zy, r = px, py, ()
+            elif len(active) == 1:  # g_p = d g_i + det g_i^perp with g_i^perp = (-g_i1, g_i0)
+                i = active[0]
+                r = (gx[i] * px + gy[i] * py,)
+                det = gx[i] * py - gy[i] * px
+                zx, zy = (-det * gy[i], det * gx[i]) if abs(det) > _PARALLEL else (0.0, 0.0)
+            else:
+                i, j = active
+                det = gx[i] * gy[j] - gy[i] * gx[j]
+                zx = zy = 0.0
+                r = ((px * gy[j] - py * gx[j]) / det, (gx[i] * py - gy[i] * px) / det)
+            # dual step: until the first active multiplier with r_j > 0 reaches zero; primal step: until row p holds
+            t1, drop = math.inf, -1
+            for k, (rk, mk) in enumerate(zip(r, mult, strict=True)):
+                if rk > _PARALLEL and mk / rk < t1:
+                    t1, drop = mk / rk, k
+            zz = zx * zx + zy * zy  # = z.g_p, without its cancellation for nearly parallel rows
+            t2 = (c[p] - px * x0 - py * x1) / zz if zz > 0.0 else math.inf
+            if t2 == math.inf and drop < 0:
+                # g_p = sum_j r_j g_j with r_j <= 0: s_p(u) = kappa + sum_j r_j s_j(u) <= kappa + tol sum_j |r_j| at
+                # every u that meets the active rows within tol, so no such u meets row p if this is < -tol
+                on_active = sum(rk * (gx[k] * x0 + gy[k] * x1 - c[k]) for rk, k in zip(r, active, strict=True))
+                kappa = px * x0 + py * x1 - c[p] - on_active
+                if kappa < -tol * (1.0 + sum(abs(rk) for rk in r)):
+                    return QPSolution(None, "infeasible", time.perf_counter() - start, "rows inconsistent")
+                break
+            if t1 < t2:  # partial step: drop the blocking row, then try p again
+                x0 += t1 * zx
+                x1 += t1 * zy
+                mult = [max(0.0, mk - t1 * rk) for rk, mk in zip(r, mult, strict=True)]
+                up += t1
+                del active[drop], mult[drop]
+                continue
+            # full step: p joins the active set. The iterate is then the projection of u_ref onto the active rows,
+            # computed from them, not accumulated: a next row nearly parallel to an active one would amplify the
+            # rounding error of accumulated steps by 1 / det
+            active.append(p)
+            p = -1
+            if len(active) == 1:
+                i = active[0]
+                mi = c[i] - gx[i] * ref0 - gy[i] * ref1
+                x0, x1, mult = ref0 + mi * gx[i], ref1 + mi * gy[i], [max(0.0, mi)]
+            else:
+                i, j = active
+                det = gx[i] * gy[j] - gy[i] * gx[j]
+                x0, x1 = (c[i] * gy[j] - gy[i] * c[j]) / det, (gx[i] * c[j] - c[i] * gx[j]) / det
+                d0, d1 = x0 - ref0, x1 - ref1
+                mult = [max(0.0, (d0 * gy[j] - d1 * gx[j]) / det), max(0.0, (gx[i] * d1 - gy[i] * d0) / det)]
+            slack = [a * x0 + b * x1 - d for a, b, d in zip(gx, gy, c, strict=True)]
+        u = self._line_search(gx, gy, c, ref0, ref1)
+        if u is None:
+            return QPSolution(None, "infeasible", time.perf_counter() - start, "line search: no feasible point")
+        return QPSolution(np.array(u), "optimal", time.perf_counter() - start, "line search")
+
+    def _line_search(
+        self, gx: list[float], gy: list[float], c: list[float], ref0: float, ref1: float
+    ) -> tuple[float, float] | None:
+        """
+        The optimum of the rows ``g_i u >= c_i`` (box included) by a search over lines, O(rows) per violated row.
+
+        If ``u_ref`` is infeasible, the optimum lies on the line ``g_i u = c_i`` of a row it violates (the KKT
+        multipliers of E28 give ``|u* - u_ref|^2 = sum_j mult_j (c_j - g_j u_ref)``). On that line, ``u(t) = u_ref
+        + (c_i - g_i u_ref) g_i + t g_i^perp``, the other rows bound ``t`` to an interval and the line's optimum is
+        ``t = 0`` clipped to it; the nearest of these is the optimum. Where rounding alone empties the interval
+        (rows crossing at one point), the middle of the gap is taken if every row holds there within ``tol / 2``
+        (a margin against rounding for the caller's check with ``tol``). A nearly parallel row needs no threshold:
+        its tiny rate sends its bound far away.
+
+        :return: the optimum, or None if no line holds a point that meets every row within ``tol / 2``
+        """
+        slop = 0.5 * self.tol
+        slack = [a * ref0 + b * ref1 - d for a, b, d in zip(gx, gy, c, strict=True)]
+        best, u = math.inf, None
+        for ix, iy, si in zip(gx, gy, slack, strict=True):
+            if si >= 0.0 or (ix == 0.0 and iy == 0.0):
+                continue
+            # s_j(u(t)) = level + rate t >= 0 on [lo, hi], and >= -slop on [lo_slop, hi_slop]
+            lo = lo_slop = -math.inf
+            hi = hi_slop = math.inf
+            for a, b, s in zip(gx, gy, slack, strict=True):
+                rate = ix * b - iy * a
+                level = s - si * (ix * a + iy * b)
+                if rate > 0.0:
+                    lo, lo_slop = max(lo, -level / rate), max(lo_slop, -(level + slop) / rate)
+                elif rate < 0.0:
+                    hi, hi_slop = min(hi, -level / rate), min(hi_slop, -(level + slop) / rate)
+                elif level < -slop:
+                    break
+                if lo_slop > hi_slop:
+                    break
+            else:
+                t = min(max(0.0, lo), hi) if lo <= hi else min(max(0.5 * (lo + hi), lo_slop), hi_slop)
+                if si * si + t * t < best:
+                    best, u = si * si + t * t, (ref0 - si * ix - t * iy, ref1 - si * iy + t * ix)
+        return u
 
 
 # cvxpy status -> our status; anything not listed (unbounded, user limit, solver error) is a failure
@@ -119,16 +236,101 @@ _CVXPY_STATUS = {
 }
 
 
+class _ParametricClarabel:
+    """
+    A DPP cvxpy problem compiled once for Clarabel, then solved without ``Problem.solve``'s per-call overhead.
+
+    ``Problem.solve`` on a compiled DPP problem still costs ≈ 2.9 ms per call for the 26-row QP, whatever the
+    formulation (box as rows or folded into the matrix parameter, expanded objective: 2.7-3.0 ms), of which Clarabel
+    takes ≈ 0.15 ms. The rest is fixed per-call work of cvxpy: assigning each ``Parameter`` value validates it
+    (≈ 0.1 ms each), ``get_problem_data`` applies the parameter -> solver-data map through about fifteen
+    ``scipy.sparse`` constructions and slicings (≈ 1.6 ms), the Clarabel interface validates the data and rebuilds
+    the upper triangle of ``P`` (≈ 0.45 ms), and unpacking the solution into the problem takes ≈ 0.2 ms. Here the
+    map is taken once from the compiled program (``Problem.get_problem_data``): cvxpy's own reduced tensors, which
+    give the structurally non-zero entries of Clarabel's ``P`` (upper triangle), ``q``, ``A`` and ``b`` from the
+    parameter vector, stacked into one CSR matrix. A solve fills the parameter vector, does one sparse mat-vec into
+    fixed CSC patterns, calls ``clarabel.DefaultSolver`` as the cvxpy interface does with ``warm_start=False`` and
+    maps Clarabel's result back with the solving chain's ``invert`` (status and variable values). Clarabel gets the
+    same data, sparsity pattern included, as from ``Problem.solve``, so the solution and status are the same (tested
+    bit for bit).
+
+    :param problem: the DPP problem
+    :param parameters: its parameters by name (the keys of the values given to :meth:`solve`)
+    :param variable: the variable whose value :meth:`solve` returns
+    :param solver_options: Clarabel settings (as for ``Problem.solve``)
+    """
+
+    def __init__(self, problem: Any, parameters: dict[str, Any], variable: Any, solver_options: dict[str, Any]) -> None:
+        import cvxpy as cp
+        import scipy.sparse as sp
+        from cvxpy.lin_ops.lin_op import CONSTANT_ID
+        from cvxpy.reductions.solvers.conic_solvers.clarabel_conif import CLARABEL, dims_to_solver_cones
+
+        self.problem, self.parameters, self.variable = problem, parameters, variable
+        for parameter in parameters.values():
+            parameter.value = np.zeros(parameter.shape)  # compiling applies the map once
+        data, self._chain, self._inverse_data = problem.get_problem_data(cp.CLARABEL, solver_opts=solver_options)
+        program = data[cp.settings.PARAM_PROB]
+        n = program.x.size
+        program.reduced_A.cache()
+        program.reduced_P.cache()
+        # [A_cvx | b_cvx] (cone constraints A_cvx x + b_cvx in K): entries in CSC order, Clarabel's A is -A_cvx
+        a_map = program.reduced_A.reduced_mat
+        a_rows, a_ptr, (m, _) = program.reduced_A.problem_data_index
+        n_a = a_ptr[n]
+        b_rows = a_rows[n_a:]
+        b_map = sp.csr_array((np.ones(len(b_rows)), (b_rows, np.arange(len(b_rows)))), shape=(m, len(b_rows))) @ a_map[n_a:]
+        # P (both triangles) in CSC order; Clarabel takes the upper triangle
+        p_map = program.reduced_P.reduced_mat
+        p_rows, p_ptr, _ = program.reduced_P.problem_data_index
+        p_cols = np.repeat(np.arange(n), np.diff(p_ptr))
+        upper = p_rows <= p_cols
+        p_ptr = np.concatenate(([0], np.cumsum(np.bincount(p_cols[upper], minlength=n))))
+        self._map = sp.vstack([p_map[upper], program.q[:n], -a_map[:n_a], b_map], format="csr")
+        self._split = np.cumsum([upper.sum(), n, n_a])
+        self._P = sp.csc_array((np.zeros(upper.sum()), p_rows[upper], p_ptr), shape=(n, n))
+        self._A = sp.csc_array((np.zeros(n_a), a_rows[:n_a], a_ptr[: n + 1]), shape=(m, n))
+        self._cones = dims_to_solver_cones(data[CLARABEL.DIMS])
+        self._settings = CLARABEL.parse_solver_opts(False, solver_options)
+        self._theta = np.zeros(program.total_param_size + 1)
+        self._theta[program.param_id_to_col[CONSTANT_ID]] = 1.0
+        self._slots = {
+            name: slice(program.param_id_to_col[p.id], program.param_id_to_col[p.id] + p.size)
+            for name, p in parameters.items()
+        }
+
+    def solve(self, values: dict[str, np.ndarray]) -> tuple[str, np.ndarray | None]:
+        """
+        Solve the problem for the given parameter values.
+
+        :param values: a value for every parameter, by name
+        :return: cvxpy's status and the variable's value (None without one)
+        """
+        import clarabel
+
+        for name, slot in self._slots.items():
+            self._theta[slot] = values[name].ravel(order="F")  # cvxpy's column-major parameter vector
+        data = self._map @ self._theta
+        p_end, q_end, a_end = self._split
+        self._P.data[:] = data[:p_end]
+        self._A.data[:] = data[q_end:a_end]
+        solver = clarabel.DefaultSolver(self._P, data[p_end:q_end], self._A, data[a_end:], self._cones, self._settings)
+        solution = self._chain.invert(solver.solve(), self._inverse_data)
+        return solution.status, solution.primal_vars.get(self.variable.id)
+
+
 class CvxpyQP:
     """
     Reference back-end: cvxpy + Clarabel, problems built lazily once per process with ``Parameter``s.
 
-    Rows beyond those given are padded with ``0 >= -1``. The built problems are dropped when pickled, so an
-    instance can be sent to ``SubprocVecEnv`` workers and rebuilds itself there.
+    Rows beyond those given are padded with ``0 >= -1``. The problems are compiled once and solved through
+    :class:`_ParametricClarabel` (the same Clarabel data and solution as ``Problem.solve``, ≈ 10x faster). The
+    built problems are dropped when pickled, so an instance can be sent to ``SubprocVecEnv`` workers and rebuilds
+    itself there.
 
     :param n_rows: number of constraint rows the problems are built for (``3 N + M``)
     :param soft_penalty: weight ``rho`` of the L1 slack in the soft problem
-    :param solver_options: extra Clarabel settings passed to ``Problem.solve``
+    :param solver_options: extra Clarabel settings (as for ``Problem.solve``)
     """
 
     name = "cvxpy"
@@ -139,30 +341,36 @@ class CvxpyQP:
         self.n_rows = n_rows
         self.soft_penalty = soft_penalty
         self.solver_options = dict(solver_options or {})
-        self._problems: dict[str, Any] | None = None
+        self._problems: dict[str, _ParametricClarabel] | None = None
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         state["_problems"] = None  # never ship a (solved) cvxpy Problem across processes
         return state
 
-    def _build(self) -> dict[str, Any]:
+    def _build(self) -> dict[str, _ParametricClarabel]:
         import cvxpy as cp
 
         u = cp.Variable(2)
         slack = cp.Variable(self.n_rows)
-        matrix = cp.Parameter((self.n_rows, 2))
-        rhs = cp.Parameter(self.n_rows)
-        u_ref = cp.Parameter(2)
-        low = cp.Parameter(2)
-        high = cp.Parameter(2)
+        parameters = {
+            "matrix": cp.Parameter((self.n_rows, 2)),
+            "rhs": cp.Parameter(self.n_rows),
+            "u_ref": cp.Parameter(2),
+            "low": cp.Parameter(2),
+            "high": cp.Parameter(2),
+        }
+        matrix, rhs, u_ref, low, high = parameters.values()
         distance = 0.5 * cp.sum_squares(u - u_ref)
         box = [u >= low, u <= high]
         hard = cp.Problem(cp.Minimize(distance), [matrix @ u >= rhs, *box])
         soft = cp.Problem(
             cp.Minimize(distance + self.soft_penalty * cp.sum(slack)), [matrix @ u + slack >= rhs, slack >= 0, *box]
         )
-        return {"u": u, "matrix": matrix, "rhs": rhs, "u_ref": u_ref, "low": low, "high": high, "hard": hard, "soft": soft}
+        return {
+            kind: _ParametricClarabel(problem, parameters, u, self.solver_options)
+            for kind, problem in (("hard", hard), ("soft", soft))
+        }
 
     def _run(
         self, kind: str, matrix: np.ndarray, rhs: np.ndarray, low: np.ndarray, high: np.ndarray, u_ref: np.ndarray
@@ -171,25 +379,21 @@ class CvxpyQP:
 
         if self._problems is None:
             self._problems = self._build()
-        p = self._problems
         n = len(rhs)
         if n > self.n_rows:
             raise ValueError(f"CvxpyQP was built for {self.n_rows} rows, got {n}")
+        start = time.perf_counter()
         padded_a = np.zeros((self.n_rows, 2))
         padded_a[:n] = matrix
         padded_b = np.full(self.n_rows, -1.0)
         padded_b[:n] = rhs
-        p["matrix"].value, p["rhs"].value = padded_a, padded_b
-        p["u_ref"].value, p["low"].value, p["high"].value = u_ref, low, high
-        start = time.perf_counter()
+        values = {"matrix": padded_a, "rhs": padded_b, "u_ref": u_ref, "low": low, "high": high}
         try:
-            p[kind].solve(solver=cp.CLARABEL, warm_start=False, **self.solver_options)
+            raw, u = self._problems[kind].solve(values)
         except (cp.error.SolverError, ArithmeticError, ValueError) as error:
             return QPSolution(None, "failed", time.perf_counter() - start, f"{type(error).__name__}: {error}")
         elapsed = time.perf_counter() - start
-        raw = str(p[kind].status)
         status = _CVXPY_STATUS.get(raw, "failed")
-        u = p["u"].value
         if status in ("optimal", "inaccurate") and (u is None or not np.all(np.isfinite(u))):
             status = "failed"
         return QPSolution(None if u is None or status not in ("optimal", "inaccurate") else np.array(u), status, elapsed, raw)
