@@ -3,18 +3,21 @@ Latency of the HOCBF safety filter: per-QP time of both back-ends, the whole fil
 
 Scenes come from the intersection environment (``sb3_usdc/Intersection-v0``, rolled out under the filter in mode
 ``"direct"`` with a random policy) and from random synthetic scenes. The environments of the steps/s table are stepped
-in turn, one step each with the same actions, so that the machine's load hits them alike. Prints Markdown tables.
+in turn, one step each with the same actions and in a random order, so that the machine's load hits them alike.
+Prints Markdown tables.
 
 Mode ``"usdc"`` uses an untrained default-size USDC model whose running uncertainty buffers are full and, as in
 training, get one new value per step (outside the timings). ``--estimator`` adds the uncertainty estimator as it
-was before its lean evaluation (:class:`LegacyEstimator`, kept here as the "before" of that change): the time of one
-``evaluate`` call of both, and the env with the filter in mode ``"usdc"`` with the old estimator.
+was before its lean evaluation (:class:`LegacyEstimator`) and before the critic's inference path
+(:class:`ModuleCriticEstimator`: the critic's module forward), both kept here as the "before" of those changes: the
+time of one ``evaluate`` call of each and of the critic alone, and the env with the filter in mode ``"usdc"`` with
+each estimator.
 
 Usage::
 
     python benchmarks/filter_speed.py --steps 300
     python benchmarks/filter_speed.py --steps 300 --no-env   # synthetic scenes only
-    python benchmarks/filter_speed.py --steps 300 --estimator   # estimator before / after
+    python benchmarks/filter_speed.py --steps 300 --estimator   # with the estimators before their changes
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ from sb3_usdc.common.uncertainty import (
     UncertaintyEstimator,
     UncertaintyTracker,
     aleatoric_uncertainty,
+    critic_actions,
     epistemic_uncertainty,
     joint_uncertainty,
 )
@@ -96,6 +100,15 @@ class LegacyEstimator(UncertaintyEstimator):
             sigma_ju=sigma_ju,
             ju_percentile=percentile,
         )
+
+
+class ModuleCriticEstimator(UncertaintyEstimator):
+    """The current estimator with the critic's module forward instead of its inference path ``predict_quantiles``."""
+
+    @th.inference_mode()
+    def quantiles(self, observations: Any, actions: np.ndarray) -> th.Tensor:
+        scaled = th.as_tensor(critic_actions(self.policy, actions), device=self.device, dtype=th.float32)
+        return self.policy.critic(self._obs_tensor(observations), scaled)
 
 
 def filled_tracker(size: int, rng: np.random.Generator) -> UncertaintyTracker:
@@ -210,31 +223,41 @@ def filter_latency(scenes: list[Scene], u_rl: np.ndarray, backend: str) -> tuple
 
 def estimator_latency(observations: list[np.ndarray], u_rl: np.ndarray) -> dict[str, list[tuple[float, float]]]:
     """
-    One ``evaluate(observation, [u_RL])`` of :class:`LegacyEstimator` and of the current estimator, called in turn
-    on every observation, on one torch thread (as the filter does), and the critic forward alone. Both share the
-    policy and running buffers, which get one new value before every observation (outside the timings), as in
-    training.
+    One ``evaluate(observation, [u_RL])`` of :class:`LegacyEstimator`, :class:`ModuleCriticEstimator` and the current
+    estimator, and the critic alone (module forward, ``predict_quantiles``), called in turn on every observation, on
+    one torch thread (as the filter does). All share the policy and running buffers, which get one new value before
+    every observation (outside the timings), as in training.
     """
     from sb3_usdc.envs import ENV_ID
 
     rng = np.random.default_rng(0)
     after = usdc_estimator(gym.make(ENV_ID), UncertaintyEstimator, rng)
-    before = LegacyEstimator(after.policy, after.tracker, after.cvar_beta)
+    estimators = {
+        "before lean evaluation (LegacyEstimator)": LegacyEstimator(after.policy, after.tracker, after.cvar_beta),
+        "module critic forward (ModuleCriticEstimator)": ModuleCriticEstimator(after.policy, after.tracker, after.cvar_beta),
+        "current (predict_quantiles)": after,
+    }
     actions = u_rl[None].astype(np.float32)
-    scaled = th.as_tensor(after.policy.scale_action(actions))
+    scaled = th.as_tensor(critic_actions(after.policy, actions))
+    critic = after.policy.critic
 
-    def critic(observation: np.ndarray) -> None:
+    def module_forward(observation: np.ndarray) -> None:
         with th.inference_mode():
-            after.policy.critic(th.as_tensor(observation[None]), scaled)
+            critic(th.as_tensor(observation[None]), scaled)
 
-    times: dict[str, list[tuple[float, float]]] = {"before": [], "after": [], "critic forward alone": []}
+    def predict_quantiles(observation: np.ndarray) -> None:
+        critic.predict_quantiles(th.as_tensor(observation[None]), scaled)
+
+    calls = {f"evaluate(s, [u_RL]), {name}": partial(e.evaluate, actions=actions) for name, e in estimators.items()}
+    calls.update({"critic alone, module forward": module_forward, "critic alone, predict_quantiles": predict_quantiles})
+    times: dict[str, list[tuple[float, float]]] = {name: [] for name in calls}
     with one_torch_thread():
-        before.evaluate(observations[0], actions), after.evaluate(observations[0], actions)
+        for call in calls.values():
+            call(observations[0])
         for observation in observations:
             after.tracker.update(rng.uniform(0, 1, 1), rng.uniform(0, 1, 1))
-            times["before"].append(timed(partial(before.evaluate, observation, actions)))
-            times["after"].append(timed(partial(after.evaluate, observation, actions)))
-            times["critic forward alone"].append(timed(partial(critic, observation)))
+            for name, call in calls.items():
+                times[name].append(timed(partial(call, observation)))
     return times
 
 
@@ -243,18 +266,24 @@ def steps_per_second(
 ) -> dict[str, tuple[float, list[float]]]:
     """
     Env steps/s under a random policy, and the wrapper's filter_time per step (if filtered), of every environment;
-    they are stepped in turn, one step each, with the same actions. Filters in mode ``"usdc"`` add one value to their
-    running buffers after every step, outside the time.
+    they are stepped in turn, one step each, with the same actions, in a new random order at every step (so that no
+    environment always follows the same one, e.g. the cvxpy back-end, which leaves the caches cold). Filters in mode
+    ``"usdc"`` add one value to their running buffers after every step, outside the time, the same sequence for each
+    (filters with the same critic then take the same decisions: their filter times are paired step by step).
     """
-    rng = np.random.default_rng(seed)
     envs = {label: make_env() for label, make_env in make_envs.items()}
     for env in envs.values():
         env.reset(seed=seed)
         env.action_space.seed(seed)
-    elapsed = dict.fromkeys(envs, 0.0)
-    filter_times: dict[str, list[float]] = {label: [] for label in envs}
+    labels = list(envs)
+    order_rng = np.random.default_rng(seed + 1)
+    tracker_rngs = {label: np.random.default_rng(seed) for label in labels}
+    elapsed = dict.fromkeys(labels, 0.0)
+    filter_times: dict[str, list[float]] = {label: [] for label in labels}
     for _ in range(n_steps):
-        for label, env in envs.items():
+        for index in order_rng.permutation(len(labels)):
+            label = labels[index]
+            env = envs[label]
             start = time.perf_counter()
             _, _, terminated, truncated, info = env.step(env.action_space.sample())
             if terminated or truncated:
@@ -263,15 +292,16 @@ def steps_per_second(
             if "safety" in info:
                 filter_times[label].append(info["safety"]["filter_time"])
             if isinstance(env, HOCBFSafetyFilter) and env.estimator is not None:
+                rng = tracker_rngs[label]
                 env.estimator.tracker.update(rng.uniform(0, 1, 1), rng.uniform(0, 1, 1))
-    return {label: (n_steps / elapsed[label], filter_times[label]) for label in envs}
+    return {label: (n_steps / elapsed[label], filter_times[label]) for label in labels}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=300, help="scenes / env steps per measurement")
     parser.add_argument("--no-env", action="store_true", help="synthetic scenes only")
-    parser.add_argument("--estimator", action="store_true", help="add the uncertainty estimator before its lean evaluation")
+    parser.add_argument("--estimator", action="store_true", help="add the uncertainty estimators before their speed-ups")
     parser.add_argument(
         "--torch-threads", type=int, default=2, help="torch threads of the process (the filter's critic calls use one)"
     )
@@ -303,8 +333,9 @@ def main() -> None:
     if args.estimator:
         print("\n| estimator | n | p50 (us) | p99 (us) | mean CPU (us) |\n|---|---|---|---|---|")
         for name, samples in estimator_latency(observations, u_rl).items():
-            print(f"| evaluate(s, [u_RL]), {name} | {len(samples)} | {percentiles(samples)} |")
-        configs.append(("usdc, fast, estimator before", "usdc", "fast", LegacyEstimator))
+            print(f"| {name} | {len(samples)} | {percentiles(samples)} |")
+        configs.append(("usdc, fast, module critic forward", "usdc", "fast", ModuleCriticEstimator))
+        configs.append(("usdc, fast, before lean evaluation", "usdc", "fast", LegacyEstimator))
 
     def make_env(mode: str | None, backend: str | None, estimator_class: type[UncertaintyEstimator] | None) -> gym.Env:
         env = gym.make(ENV_ID)
@@ -324,6 +355,13 @@ def main() -> None:
             print(f"| {label} | {rate:.1f} | {p50:8.1f} | {p99:8.1f} | {100 * p50 * 1e-6 * rate:.1f} % |")
         else:
             print(f"| {label} | {rate:.1f} | - | - | - |")
+    # the environments take the same actions in the same scenes, step by step: per-step differences are paired
+    current = np.asarray(results["usdc, fast"][1])
+    for label, (_, filter_times) in results.items():
+        if label.startswith("usdc, fast, "):
+            difference = (np.asarray(filter_times) - current) * 1e6
+            median, mean = np.median(difference), difference.mean()
+            print(f"\nfilter_time per step, {label} minus usdc, fast: median {median:.1f} us, mean {mean:.1f} us")
 
 
 if __name__ == "__main__":

@@ -1,11 +1,23 @@
-"""Fast paths of the ensemble critic update: the chunked fused quantile-Huber loss against the plain formula."""
+"""
+Fast paths of the ensemble critic: the chunked fused quantile-Huber loss of the update against the plain formula, and
+the inference path (``predict_quantiles``) against the module forward.
+"""
 
+import numpy as np
 import pytest
 import torch as th
+from gymnasium import spaces
 from sb3_contrib.common.utils import quantile_huber_loss
+from torch import nn
 
 from sb3_usdc.common import quantiles
+from sb3_usdc.common.policies import (
+    AttentionQuantileEnsemblePolicy,
+    MultiInputQuantileEnsemblePolicy,
+    QuantileEnsemblePolicy,
+)
 from sb3_usdc.common.quantiles import masked_quantile_huber_loss, pairwise_quantile_huber, quantile_midpoints
+from sb3_usdc.envs.layout import ObservationLayout
 
 N_MEMBERS, N_QUANTILES, BATCH, CHUNK_ROWS = 5, 32, 60, 25
 
@@ -59,3 +71,55 @@ def test_chunked_loss_float32_matches_sb3_contrib():
 def test_mismatched_target_raises():
     with pytest.raises(ValueError, match="do not match"):
         pairwise_quantile_huber(th.zeros(4, 3, 8), th.zeros(4, 2, 8))
+
+
+ACTIONS = spaces.Box(-1, 1, (2,), np.float32)
+DICT_OBS = spaces.Dict({"state": spaces.Box(-1, 1, (3,), np.float32), "goal": spaces.Box(-1, 1, (2,), np.float32)})
+FLAT_OBS = spaces.Box(-np.inf, np.inf, (ObservationLayout().size,), np.float32)
+
+
+@pytest.mark.parametrize(
+    "policy_class, observation_space, kwargs, direct_features",
+    [
+        (QuantileEnsemblePolicy, spaces.Box(-1, 1, (3, 2), np.float32), dict(prior_scale=1.0), True),
+        (QuantileEnsemblePolicy, spaces.Box(-1, 1, (5,), np.float32), dict(prior_scale=0.0), True),
+        (QuantileEnsemblePolicy, spaces.Box(-1, 1, (5,), np.float32), dict(prior_scale=0.5, activation_fn=nn.Tanh), True),
+        (QuantileEnsemblePolicy, spaces.Box(0, 255, (8, 8, 1), np.uint8), dict(prior_scale=1.0), False),
+        (MultiInputQuantileEnsemblePolicy, DICT_OBS, dict(prior_scale=1.0), False),
+        (MultiInputQuantileEnsemblePolicy, DICT_OBS, dict(prior_scale=0.0), False),
+        (AttentionQuantileEnsemblePolicy, FLAT_OBS, dict(prior_scale=1.0), False),
+    ],
+)
+def test_predict_quantiles_matches_the_module_forward(policy_class, observation_space, kwargs, direct_features):
+    """
+    The inference path against ``forward``, before and after the parameters and the prior's buffers change in place (as
+    in an optimiser step) and by ``load_state_dict``: it follows the live tensors. Only a FlattenExtractor on a non-image Box
+    has its features computed directly; the other extractors run as modules (their forward hook fires).
+    """
+    th.manual_seed(0)
+    policy = policy_class(observation_space, ACTIONS, lambda _: 1e-3, net_arch=[16, 16], n_critics=3, n_quantiles=8, **kwargs)
+    critic = policy.critic
+    extractor_calls = []
+    critic.features_extractor.register_forward_hook(lambda *_: extractor_calls.append(1))
+    for batch_size in (1, 4):
+        observations = [observation_space.sample() for _ in range(batch_size)]
+        if isinstance(observation_space, spaces.Dict):
+            obs = {key: th.as_tensor(np.stack([o[key] for o in observations])) for key in observation_space.spaces}
+        else:
+            obs = th.as_tensor(np.stack(observations))
+        actions = th.rand(batch_size, 2) * 2 - 1
+        for change in ("none", "in place", "load_state_dict"):
+            if change == "in place":
+                with th.no_grad():
+                    for tensor in [*critic.parameters(), *critic.buffers()]:
+                        if tensor.is_floating_point():
+                            tensor.add_(0.1 * th.randn_like(tensor))
+            elif change == "load_state_dict":
+                critic.load_state_dict(policy.critic_target.state_dict())
+            with th.no_grad():
+                expected = critic(obs, actions)
+            extractor_calls.clear()
+            result = critic.predict_quantiles(obs, actions)
+            assert len(extractor_calls) == (0 if direct_features else 1)
+            assert result.shape == (batch_size, 3, 8) and result.is_inference()
+            assert th.allclose(result, expected, rtol=1e-5, atol=1e-6)

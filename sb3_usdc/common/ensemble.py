@@ -69,3 +69,18 @@ def create_ensemble_mlp(
         last = width
     layers.append(EnsembleLinear(n_members, last, output_dim, trainable))
     return nn.Sequential(*layers)
+
+
+def sequential_forward(net: nn.Sequential, x: th.Tensor) -> th.Tensor:
+    """
+    ``net(x)`` with each layer's ``forward`` called directly: the same operations on the live parameters and buffers,
+    hence the same result, without ``nn.Module.__call__`` (no hooks run). For small inference batches, where that
+    dispatch is a large part of the time (one ensemble MLP of :func:`create_ensemble_mlp` has five modules).
+
+    :param net: a sequence of modules
+    :param x: input of the first module
+    :return: output of the last module
+    """
+    for layer in net:
+        x = layer.forward(x)
+    return x

@@ -2,19 +2,20 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BaseModel
-from stable_baselines3.common.preprocessing import get_action_dim, get_flattened_obs_dim, preprocess_obs
+from stable_baselines3.common.preprocessing import get_action_dim, get_flattened_obs_dim, is_image_space, preprocess_obs
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, CombinedExtractor, FlattenExtractor
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.sac.policies import SACPolicy
 from torch import nn
 
 from sb3_usdc.common.attention import IntersectionAttentionExtractor
-from sb3_usdc.common.ensemble import create_ensemble_mlp
+from sb3_usdc.common.ensemble import create_ensemble_mlp, sequential_forward
 
 
 def flat_observation_dim(observation_space: spaces.Space) -> int:
@@ -33,6 +34,9 @@ class QuantileEnsembleCritic(BaseModel):
 
     The prior sees the flattened preprocessed observation (not the trainable features), so it is a fixed
     function of ``(s, a)`` whatever the features extractor. Gradients w.r.t. the action flow through both parts.
+
+    :meth:`forward` is what training uses; :meth:`predict_quantiles` gives the same quantiles for inference (the
+    safety filter's batch-1 calls) with less overhead.
 
     :param observation_space: observation space
     :param action_space: action space
@@ -76,8 +80,15 @@ class QuantileEnsembleCritic(BaseModel):
         if prior_scale > 0:
             prior_input = flat_observation_dim(observation_space) + action_dim
             self.prior_net = create_ensemble_mlp(n_critics, prior_input, n_quantiles, net_arch, activation_fn, trainable=False)
+        # the features are the flattened observation as it is (preprocess_obs of a non-image Box is a float cast, then
+        # SB3's FlattenExtractor), i.e. also the prior's input: predict_quantiles computes them with two tensor ops
+        space = self.observation_space
+        self._flat_features = (
+            type(self.features_extractor) is FlattenExtractor and isinstance(space, spaces.Box) and not is_image_space(space)
+        )
 
     def _flat_observation(self, obs: PyTorchObs) -> th.Tensor:
+        """The preprocessed observation, flattened (for a Dict space, every key's, concatenated in the space's order)."""
         preprocessed = preprocess_obs(obs, self.observation_space, normalize_images=self.normalize_images)
         if isinstance(preprocessed, dict):
             return th.cat([preprocessed[key].flatten(start_dim=1) for key in self.observation_space.spaces], dim=1)
@@ -89,14 +100,57 @@ class QuantileEnsembleCritic(BaseModel):
         :param actions: a batch of (scaled) actions, shape (B, action_dim)
         :return: quantiles, shape (B, n_critics, n_quantiles)
         """
+        return self._ensemble_quantiles(*self._features(obs), actions, nn.Module.__call__)
+
+    @th.inference_mode()
+    def predict_quantiles(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
+        """
+        :meth:`forward` for inference, without autograd: the same operations on the same live parameters and buffers
+        (equal results), with the ensemble MLPs run layer by layer without module dispatch
+        (:func:`~sb3_usdc.common.ensemble.sequential_forward`) and, for a ``FlattenExtractor`` on a non-image Box
+        observation, the features (which are then also the prior's input) computed directly. Other features
+        extractors (Dict observations, attention) run as in :meth:`forward`.
+
+        :param obs: a batch of observations
+        :param actions: a batch of (scaled) actions, shape (B, action_dim)
+        :return: quantiles, shape (B, n_critics, n_quantiles) (an inference tensor)
+        """
+        if self._flat_features:
+            features = flat_obs = obs.float().flatten(start_dim=1)
+        else:
+            features, flat_obs = self._features(obs)
+        return self._ensemble_quantiles(features, flat_obs, actions, sequential_forward)
+
+    def _features(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor | None]:
+        """The features of the trainable part, and the prior's input observation (None without priors)."""
         # Learn the features extractor using the policy loss only when it is shared (as SB3's ContinuousCritic)
         with th.set_grad_enabled(not self.share_features_extractor):
             features = self.extract_features(obs, self.features_extractor)
-        inputs = th.cat([features, actions], dim=1)
-        quantiles = self.quantile_net(inputs.unsqueeze(0).expand(self.n_critics, -1, -1))
+        return features, None if self.prior_net is None else self._flat_observation(obs)
+
+    def _ensemble_quantiles(
+        self,
+        features: th.Tensor,
+        flat_obs: th.Tensor | None,
+        actions: th.Tensor,
+        apply: Callable[[nn.Sequential, th.Tensor], th.Tensor],
+    ) -> th.Tensor:
+        """
+        The ensemble on (features, actions), mixed with the priors on (flattened observation, actions) (E16).
+
+        :param features: output of the features extractor, shape (B, features_dim)
+        :param flat_obs: flattened preprocessed observation, shape (B, obs_dim); None without priors; where it is
+            ``features`` itself, both networks get the same input tensor
+        :param actions: shape (B, action_dim)
+        :param apply: how an ensemble MLP is applied to its input (``nn.Module.__call__`` or ``sequential_forward``)
+        :return: quantiles, shape (B, n_critics, n_quantiles)
+        """
+        inputs = th.cat([features, actions], dim=1).unsqueeze(0).expand(self.n_critics, -1, -1)
+        quantiles = apply(self.quantile_net, inputs)
         if self.prior_net is not None:
-            prior_inputs = th.cat([self._flat_observation(obs), actions], dim=1)
-            prior = self.prior_net(prior_inputs.unsqueeze(0).expand(self.n_critics, -1, -1))
+            if flat_obs is not features:
+                inputs = th.cat([flat_obs, actions], dim=1).unsqueeze(0).expand(self.n_critics, -1, -1)
+            prior = apply(self.prior_net, inputs)
             quantiles = (quantiles + self.prior_scale * prior) / (1.0 + self.prior_scale)  # E16
         return quantiles.transpose(0, 1)
 

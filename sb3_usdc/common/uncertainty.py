@@ -50,6 +50,17 @@ def aleatoric_uncertainty(quantiles: ArrayT) -> ArrayT:
     return quantiles.var(dim=-1, unbiased=False).sqrt().mean(dim=-1)
 
 
+def critic_actions(policy: USDCPolicy, actions: np.ndarray) -> np.ndarray:
+    """
+    Env-space actions as the critic takes them: float32, scaled to [-1, 1] by the policy.
+
+    :param policy: the policy
+    :param actions: env-space actions, shape (K, action_dim)
+    :return: shape (K, action_dim)
+    """
+    return policy.scale_action(np.asarray(actions, dtype=np.float32).reshape(len(actions), -1))
+
+
 def tanh_normalize(x: np.ndarray, mean: float, std: float) -> np.ndarray:
     """
     U(x) of E22, read as ``0.5 * (tanh((x - mean) / std) + 1)`` with the running mean and std of the signal.
@@ -201,8 +212,9 @@ class UncertaintyEstimator:
     workers of a ``SubprocVecEnv``; build it with :meth:`sb3_usdc.usdc.USDC.uncertainty_estimator`.
 
     The policy's device and the CVaR weights of its critic are looked up once, here (build a new estimator for a
-    policy moved to another device). The critic runs in torch; everything after it in numpy (float64), from one
-    device-to-host copy of the quantiles (small numpy operations cost less than small torch ones).
+    policy moved to another device). The critic runs in torch (its inference path,
+    :meth:`~sb3_usdc.common.policies.QuantileEnsembleCritic.predict_quantiles`); everything after it in numpy
+    (float64), from one device-to-host copy of the quantiles (small numpy operations cost less than small torch ones).
 
     :param policy: a :class:`~sb3_usdc.usdc.policies.USDCPolicy` (or a copy of one)
     :param tracker: the running buffers
@@ -228,7 +240,6 @@ class UncertaintyEstimator:
             return th.as_tensor(observations, device=self.device)
         return self.policy.obs_to_tensor(observations)[0]
 
-    @th.inference_mode()
     def quantiles(self, observations: Any, actions: np.ndarray) -> th.Tensor:
         """
         Per-member quantiles for a batch of observations and env-space actions (an inference tensor: no autograd).
@@ -237,8 +248,8 @@ class UncertaintyEstimator:
         :param actions: env-space actions, shape (K, action_dim)
         :return: shape (K, n_critics, n_quantiles)
         """
-        scaled = self.policy.scale_action(np.asarray(actions, dtype=np.float32).reshape(len(actions), -1))
-        return self.policy.critic(self._obs_tensor(observations), th.as_tensor(scaled, device=self.device, dtype=th.float32))
+        scaled = th.as_tensor(critic_actions(self.policy, actions), device=self.device, dtype=th.float32)
+        return self.policy.critic.predict_quantiles(self._obs_tensor(observations), scaled)
 
     def evaluate_batch(self, observations: Any, actions: np.ndarray) -> UncertaintyEstimate:
         """Uncertainty of K (observation, action) pairs given as a batch of K observations and K actions."""
