@@ -25,15 +25,18 @@ import argparse
 import datetime
 import os
 import time
-from collections.abc import Iterator
 from functools import partial
 from typing import Any
 
 import numpy as np
-from filter_speed import env_scenes, synthetic_scenes, timed  # benchmarks/ is on sys.path when run as a script
+from filter_speed import (  # benchmarks/ is on sys.path when run as a script
+    binding_problem,
+    env_scenes,
+    synthetic_scenes,
+    timed,
+)
 
 from sb3_usdc.safety import SafetyFilter
-from sb3_usdc.safety.constraints import linearize_rows, normalize_rows, select_pairs
 from sb3_usdc.safety.qp import _CVXPY_STATUS, CvxpyQP, QPSolution
 from sb3_usdc.safety.scene import Scene
 
@@ -112,23 +115,6 @@ class ProblemSolveCvxpyQP:
         return self._run("soft", matrix, rhs, low, high, u_ref)
 
 
-def qp_problems(scenes: list[Scene], u_rl: np.ndarray) -> Iterator[tuple[np.ndarray, ...]]:
-    """``(A, b, lo, hi, target)`` of every scene whose rows bind, built as in ``filter_speed.qp_latency``."""
-    reference = SafetyFilter()
-    for scene in scenes:
-        low, high = reference.qp_box(scene)
-        target = np.clip(np.array([u_rl[0], np.tan(u_rl[1])]), low, high)
-        pairs = select_pairs(scene, reference.n_obstacles, reference.n_boundary)
-        if len(pairs) == 0:
-            continue
-        matrix, rhs = linearize_rows(scene.ego_state, pairs, target, scene.wheelbase, scene.dt, reference.decay)
-        matrix, rhs, norms = normalize_rows(matrix, rhs)
-        rhs = rhs + reference.margin(scene.dt, 0.0) / norms
-        if np.all(matrix @ target >= rhs):
-            continue
-        yield matrix, rhs, low, high, target
-
-
 def compare(
     scenes: list[Scene], u_rl: np.ndarray, backends: dict[str, Any], repeats: int
 ) -> dict[str, tuple[dict[str, list[tuple[float, float]]], float]]:
@@ -139,7 +125,9 @@ def compare(
     """
     results: dict[str, tuple[dict[str, list[tuple[float, float]]], float]] = {}
     order = list(backends)
-    for matrix, rhs, low, high, target in qp_problems(scenes, u_rl):
+    reference = SafetyFilter()
+    problems = (binding_problem(scene, u_rl, reference) for scene in scenes)
+    for matrix, rhs, low, high, target in (problem for problem in problems if problem is not None):
         problems = [("hard QP", "solve", (matrix, rhs, low, high, target))]
         if backends["after"].solve(matrix, rhs, low, high, target).status == "infeasible":
             problems.append(("soft QP", "solve_soft", (matrix, rhs, np.array([low[0], target[1]]), target, target)))

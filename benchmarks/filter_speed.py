@@ -175,6 +175,27 @@ def percentiles(samples: list[tuple[float, float]]) -> str:
     return f"{np.percentile(values[:, 0], 50):8.1f} | {np.percentile(values[:, 0], 99):8.1f} | {values[:, 1].mean():8.1f}"
 
 
+def binding_problem(
+    scene: Scene, u_rl: np.ndarray, reference: SafetyFilter
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """
+    The hard QP ``(A, b, lo, hi, target)`` of ``scene`` for the physical action ``u_rl``, with the rows as
+    ``reference`` builds them (linearised at the clipped ``u_rl``, normalised, plain margin ``W(0)``); None where the
+    scene gives no rows or ``u_rl`` already meets them.
+    """
+    low, high = reference.qp_box(scene)
+    target = np.clip(np.array([u_rl[0], np.tan(u_rl[1])]), low, high)
+    pairs = select_pairs(scene, reference.n_obstacles, reference.n_boundary)
+    if len(pairs) == 0:
+        return None
+    matrix, rhs = linearize_rows(scene.ego_state, pairs, target, scene.wheelbase, scene.dt, reference.decay)
+    matrix, rhs, norms = normalize_rows(matrix, rhs)
+    rhs = rhs + reference.margin(scene.dt, 0.0) / norms
+    if np.all(matrix @ target >= rhs):
+        return None
+    return matrix, rhs, low, high, target
+
+
 def qp_latency(scenes: list[Scene], u_rl: np.ndarray) -> dict[str, list[tuple[float, float]]]:
     """
     Time of one hard-QP solve per back-end on every scene where the rows bind, split by feasibility, and of one
@@ -186,16 +207,10 @@ def qp_latency(scenes: list[Scene], u_rl: np.ndarray) -> dict[str, list[tuple[fl
     backends = {name: flt.backend for name, flt in filters.items()}
     times: dict[str, list[tuple[float, float]]] = {}
     for scene in scenes:
-        low, high = reference.qp_box(scene)
-        target = np.clip(np.array([u_rl[0], np.tan(u_rl[1])]), low, high)
-        pairs = select_pairs(scene, reference.n_obstacles, reference.n_boundary)
-        if len(pairs) == 0:
+        problem = binding_problem(scene, u_rl, reference)
+        if problem is None:
             continue
-        matrix, rhs = linearize_rows(scene.ego_state, pairs, target, scene.wheelbase, scene.dt, reference.decay)
-        matrix, rhs, norms = normalize_rows(matrix, rhs)
-        rhs = rhs + reference.margin(scene.dt, 0.0) / norms
-        if np.all(matrix @ target >= rhs):
-            continue
+        matrix, rhs, low, high, target = problem
         for name, backend in backends.items():
             status = backend.solve(matrix, rhs, low, high, target).status  # warm-up (cvxpy builds its problem once)
             key = f"{name}, {'feasible' if status in ('optimal', 'inaccurate') else 'infeasible'}"

@@ -25,10 +25,10 @@ import time
 
 import numpy as np
 import torch as th
-from filter_speed import env_scenes, synthetic_scenes
+from filter_speed import binding_problem, env_scenes, synthetic_scenes
 
 from sb3_usdc.safety import SafetyFilter
-from sb3_usdc.safety.constraints import linearize_rows, normalize_rows, select_pairs
+from sb3_usdc.safety.constraints import select_pairs
 from sb3_usdc.safety.qp import FEASIBILITY_TOL, ExactQP, QPSolution
 from sb3_usdc.safety.scene import Scene
 
@@ -89,22 +89,16 @@ class EnumerationQP:
 
 
 def scene_problems(scenes: list[Scene], rng: np.random.Generator) -> list[Problem]:
-    """The hard QP of each scene (rows as ``qp_latency`` builds them) for two RL actions, where the rows bind."""
+    """The hard QP of each scene (:func:`filter_speed.binding_problem`) for two RL actions, where the rows bind."""
     reference = SafetyFilter()
     problems = []
     for scene in scenes:
-        low, high = reference.qp_box(scene)
-        pairs = select_pairs(scene, reference.n_obstacles, reference.n_boundary)
-        if len(pairs) == 0:
+        if len(select_pairs(scene, reference.n_obstacles, reference.n_boundary)) == 0:
             continue
         for u_rl in (np.array([3.0, 0.0]), rng.uniform(scene.action_low, scene.action_high)):
-            target = np.clip(np.array([u_rl[0], np.tan(u_rl[1])]), low, high)
-            matrix, rhs = linearize_rows(scene.ego_state, pairs, target, scene.wheelbase, scene.dt, reference.decay)
-            matrix, rhs, norms = normalize_rows(matrix, rhs)
-            rhs = rhs + reference.margin(scene.dt, 0.0) / norms
-            if np.all(matrix @ target >= rhs):
-                continue
-            problems.append((matrix, rhs, low, high, target))
+            problem = binding_problem(scene, u_rl, reference)
+            if problem is not None:
+                problems.append(problem)
     return problems
 
 
