@@ -4,6 +4,7 @@
 # 10 Hz, and draw the learning curves.
 #
 # Usage: bash examples/first_results.sh [STEPS] [SEED] [OUT]     (from the repository root, after the README install)
+# EPISODES=N sets the test episodes per task (default 200, as in the paper), e.g. for a quick check of the recipe.
 #
 # Budget choices (docs/results/first_100k/README.md says how they were chosen): MlpPolicy [128, 128] for both methods
 # (the AttentionPolicy of hyperparams/ costs 150-220 ms per update here, 4-6x the MLP) and half an update per
@@ -13,6 +14,7 @@ set -euo pipefail
 STEPS=${1:-100000}
 SEED=${2:-0}
 OUT=${3:-docs/results/first_100k}
+EPISODES=${EPISODES:-200}
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1
 mkdir -p "$OUT" logs
 
@@ -25,7 +27,7 @@ latest_zip() {  # $1: algo
   echo "$(ls -d logs/"$1"/sb3_usdc-Intersection-v0_* | sort -t_ -k3 -n | tail -n 1)/sb3_usdc-Intersection-v0.zip"
 }
 evaluate() {  # $1: zip, $2: algo, $3: filter mode, $4: name, $5: output stem
-  python -m sb3_usdc.evaluate "$1" --algo "$2" --filter-mode "$3" --name "$4" --out "$OUT/$5_s${SEED}" --no-progress \
+  python -m sb3_usdc.evaluate "$1" --algo "$2" --filter-mode "$3" --name "$4" --out "$OUT/$5_s${SEED}" --episodes "$EPISODES" --no-progress \
     > "$OUT/$5_s${SEED}.log" 2>&1
 }
 
