@@ -236,6 +236,12 @@ def test_destination_reward_weight(weight):
     assert info["rewards"]["destination"] == pytest.approx(-weight * d_des**2)
 
 
+@pytest.mark.parametrize("weight", [-0.1, float("nan"), float("inf")])
+def test_destination_reward_weight_is_checked(weight):
+    with pytest.raises(ValueError, match="destination_reward_weight"):
+        make_env(destination_reward_weight=weight).reset(seed=0)
+
+
 def test_waiting_scores_above_a_collision():
     # a stopped ego on its route must not lose more per episode than a collision costs (docs/environment.md)
     env = make_env()

@@ -203,6 +203,9 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
             raise ValueError(f"spawn_probability must be in [0, 1], got {config['spawn_probability']!r}")
         if config["initial_vehicle_count"] < 0 or config["duration"] <= 0:
             raise ValueError("initial_vehicle_count must be >= 0 and duration > 0")
+        weight = config["destination_reward_weight"]
+        if not (np.isfinite(weight) and weight >= 0.0):
+            raise ValueError(f"destination_reward_weight must be finite and >= 0 (a cost on the distance), got {weight!r}")
         utils.class_from_path(config["other_vehicles_type"])
 
     @property
