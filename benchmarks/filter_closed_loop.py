@@ -12,11 +12,13 @@ Policies (``u = [a_lon, delta_f]`` normalised; positive steering turns to the dr
 * ``const-left`` / ``const-right``: ``[0.3, -0.3]`` / ``[0.3, 0.3]`` on the left / right task (circles off the road)
 * ``pursuit-<task>``: throttle 0.3 and pure-pursuit steering on the observed waypoint 6 m ahead, per task
 * ``random``: uniform random actions (seeded), random task
+* ``model-<task>``: a trained USDC model (``--model``, deterministic actions), per task
 
 Usage::
 
     python benchmarks/filter_closed_loop.py --episodes 10
     python benchmarks/filter_closed_loop.py --episodes 10 --policies const-straight random --modes off direct
+    python benchmarks/filter_closed_loop.py --episodes 12 --policies model-left --model M.zip --policy-frequency 10
 """
 
 from __future__ import annotations
@@ -72,6 +74,7 @@ POLICIES: dict[str, tuple[str, Callable[[gym.Env], Policy]]] = {
     "pursuit-right": ("right", pursuit),
     "random": ("random", lambda env: lambda obs, rng: rng.uniform(-1.0, 1.0, 2).astype(np.float32)),
 }
+MODEL_POLICIES = ("model-left", "model-straight", "model-right")
 MODES = ("off", "direct", "usdc")
 
 
@@ -82,10 +85,10 @@ def tiny_model(env: gym.Env):
     return USDC("MlpPolicy", env, n_critics=3, n_quantiles=8, policy_kwargs=dict(net_arch=[32, 32]), seed=0, device="cpu")
 
 
-def run(policy_name: str, mode: str, episodes: int, filter_kwargs: dict) -> dict:
+def run(policy_name: str, mode: str, episodes: int, filter_kwargs: dict, env_config: dict | None = None) -> dict:
     """Outcomes and stage counts of ``episodes`` seeded episodes (seeds 0 .. episodes - 1)."""
     task, make_policy = POLICIES[policy_name]
-    env = HOCBFSafetyFilter(gym.make(ENV_ID, config={"task": task}), mode=mode, **filter_kwargs)
+    env = HOCBFSafetyFilter(gym.make(ENV_ID, config={"task": task, **(env_config or {})}), mode=mode, **filter_kwargs)
     if mode == "usdc":
         attach_model(env, tiny_model(env))
     outcomes, stages, steps, start = Counter(), Counter(), 0, time.perf_counter()
@@ -108,24 +111,41 @@ def run(policy_name: str, mode: str, episodes: int, filter_kwargs: dict) -> dict
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--episodes", type=int, default=10)
-    parser.add_argument("--policies", nargs="+", default=list(POLICIES), choices=list(POLICIES))
+    parser.add_argument("--policies", nargs="+", default=list(POLICIES), choices=[*POLICIES, *MODEL_POLICIES])
     parser.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES))
     parser.add_argument("--decay", type=float, default=None, help="lambda of the filter (default: the filter's)")
     parser.add_argument("--gamma", type=float, default=None, help="Gamma of the TTCBF margin (default: the filter's)")
     parser.add_argument("--static", action="store_true", help="static obstacles in the derivatives (constant_velocity=False)")
+    parser.add_argument("--soft-steering", choices=("road", "rl"), default=None, help="steering of the soft stage")
+    parser.add_argument("--model", default=None, help="USDC zip: adds the policies model-left/-straight/-right")
+    parser.add_argument("--policy-frequency", type=int, default=None, help="policy Hz (default: the env's, 5)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     register_envs()
     filter_kwargs = {key: value for key, value in (("decay", args.decay), ("gamma", args.gamma)) if value is not None}
     if args.static:
         filter_kwargs["constant_velocity"] = False
+    if args.soft_steering:
+        filter_kwargs["soft_steering"] = args.soft_steering
+    env_config = {} if args.policy_frequency is None else {"policy_frequency": args.policy_frequency}
+    if args.model:
+        from sb3_usdc.usdc import USDC
+
+        model = USDC.load(args.model, buffer_size=1, device="cpu")
+
+        def model_policy(env: gym.Env) -> Policy:
+            return lambda obs, rng: model.predict(obs, deterministic=True)[0]
+
+        for name in MODEL_POLICIES:
+            POLICIES[name] = (name.removeprefix("model-"), model_policy)
+        args.policies += [name for name in MODEL_POLICIES if name not in args.policies]
     settings = filter_kwargs or "defaults"
     print(f"{args.episodes} episodes per row (seeds 0-{args.episodes - 1}), default traffic, filter {settings}\n")
     print("| policy | mode | collision | off-road | arrived | frozen | stages (none/hard/relaxed/soft/emergency) | s |")
     print("|---|---|---|---|---|---|---|---|")
     for policy_name in args.policies:
         for mode in args.modes:
-            r = run(policy_name, mode, args.episodes, filter_kwargs)
+            r = run(policy_name, mode, args.episodes, filter_kwargs, env_config)
             o, s = r["outcomes"], r["stages"]
             stage_text = (
                 "-" if mode == "off" else "/".join(str(s[k]) for k in ("none", "hard", "relaxed", "soft", "emergency"))

@@ -59,6 +59,21 @@ def test_close_start_takes_the_ladder_and_recovers():
     assert stages.get("soft", 0) > 0 and stages.get("hard", 0) > 0 and min_h >= 0.0
 
 
+def test_soft_stage_keeps_the_ego_on_the_road():
+    """
+    A stopped car too close to stop for (hard QP infeasible) while u_RL steers towards a road edge: the soft stage
+    brakes with a steering that meets the road rows (braking with u_RL's steering, as before, left the road).
+    """
+    env = SyntheticSceneEnv(
+        ego_state=(0.0, 0.0, 8.0, 0.0), vehicles=((15.0, 0.0, 0.0, 0.0),), boundary_points=EDGE, dt=0.1, max_steps=40
+    )
+    naive_min_h, _ = rollout(env, np.array([1.0, 0.6]), None)
+    min_h, stages = rollout(env, np.array([1.0, 0.6]), SafetyFilter())
+    rl_steering_min_h, _ = rollout(env, np.array([1.0, 0.6]), SafetyFilter(soft_steering="rl"))
+    assert naive_min_h < 0.0 and stages.get("soft", 0) > 0
+    assert min_h >= 0.0 > rl_steering_min_h
+
+
 def test_cvxpy_backend_gives_the_same_rollout():
     kwargs, u_rl = SCENES["crossing traffic"]
     env = SyntheticSceneEnv(ego_state=(0.0, 0.0, 8.0, 0.0), **kwargs)

@@ -383,10 +383,36 @@ def test_soft_stage_brakes_for_the_car_ahead_whatever_the_car_behind_wants():
     """Infeasible both ways (a car ahead wants a <= -10, one closing from behind a >= 5): brake, do not trade."""
     flt = SafetyFilter()
     matrix, rhs, norms = normalize_rows(np.array([[-1.0, 0.0], [1.0, 0.0]]), np.array([10.0, 5.0]))
-    u, stage, _, violation, _ = flt._ladder(matrix, rhs, norms, LOW, HIGH, np.array([2.0, 0.3]), 0.0, 0.0, [])
+    obstacles = np.zeros(2, dtype=bool)
+    u, stage, _, violation, _ = flt._ladder(matrix, rhs, norms, obstacles, LOW, HIGH, np.array([2.0, 0.3]), 0.0, 0.0, [])
     assert stage == "soft"
     np.testing.assert_allclose(u, [-5.0, 0.3], atol=1e-6)
     assert violation == pytest.approx(10.0)  # the rear row is still reported
+
+
+@pytest.mark.parametrize("backend", ["fast", "cvxpy"])
+def test_soft_stage_steers_to_meet_the_road_rows(backend):
+    """
+    Infeasible (a car ahead wants a <= -10) while u_RL steers towards a kerb (road row tan(delta) <= 0.1): the soft
+    stage brakes with the nearest steering that meets the road row, not with u_RL's; without a road row it keeps
+    u_RL's steering.
+    """
+    flt = SafetyFilter(backend=backend)
+    matrix, rhs, norms = normalize_rows(np.array([[-1.0, 0.0], [0.0, -1.0]]), np.array([10.0, -0.1]))
+    road = np.array([False, True])
+    statuses: list[str] = []
+    u, stage, _, violation, _ = flt._ladder(matrix, rhs, norms, road, LOW, HIGH, np.array([2.0, 0.3]), 0.0, 0.0, statuses)
+    assert stage == "soft", statuses
+    np.testing.assert_allclose(u, [-5.0, 0.1], atol=1e-6)
+    assert violation == pytest.approx(5.0)  # the car's row, a_min = -5 against -10
+    u, stage, _, _, _ = flt._ladder(matrix, rhs, norms, np.zeros(2, dtype=bool), LOW, HIGH, np.array([2.0, 0.3]), 0.0, 0.0, [])
+    assert stage == "soft"
+    np.testing.assert_allclose(u, [-5.0, 0.3], atol=1e-6)
+    # soft_steering="rl": u_RL's steering whatever the road rows say
+    rl = SafetyFilter(backend=backend, soft_steering="rl")
+    u, stage, _, _, _ = rl._ladder(matrix, rhs, norms, road, LOW, HIGH, np.array([2.0, 0.3]), 0.0, 0.0, [])
+    assert stage == "soft"
+    np.testing.assert_allclose(u, [-5.0, 0.3], atol=1e-6)
 
 
 def test_emergency_action_brakes_fully_with_the_rl_steering():
@@ -426,6 +452,7 @@ def test_filter_rejects_bad_configuration():
         (dict(n_obstacles=0, n_boundary=0), "n_obstacles"),
         (dict(n_linearizations=0), "n_linearizations"),
         (dict(max_lateral_acceleration=0.0), "max_lateral_acceleration"),
+        (dict(soft_steering="free"), "soft_steering"),
     ]:
         with pytest.raises(ValueError, match=match):
             SafetyFilter(**kwargs)
@@ -436,7 +463,8 @@ def test_soft_stage_stays_well_scaled_with_unreachable_rows():
     flt = SafetyFilter()
     matrix, rhs, norms = normalize_rows(np.array([[1.0, 0.0], [0.0, 1.0]]), np.array([1e6, 0.5]))
     target = np.array([2.0, 0.0])
-    u, stage, _, violation, _ = flt._ladder(matrix, rhs, norms, LOW, HIGH, target, 0.0, 0.0, statuses := [])
+    obstacles = np.zeros(2, dtype=bool)
+    u, stage, _, violation, _ = flt._ladder(matrix, rhs, norms, obstacles, LOW, HIGH, target, 0.0, 0.0, statuses := [])
     assert stage == "soft", statuses
     np.testing.assert_allclose(u, target, atol=1e-5)  # never above the acceleration of u_RL, its steering kept
     assert violation == pytest.approx(1e6 - 2.0)

@@ -12,12 +12,13 @@ returned because a solve failed):
 3. ``"relaxed"``: the QP with the plain TTCBF margin ``W(0) = Gamma * dt^3`` (skipped when ``W(sigma_JU) = W(0)``).
 4. ``"soft"``: no input meets every row, so only slow down: ``min 1/2 |u - u_RL|^2 + rho * sum(s)`` with an L1
    slack ``s >= 0`` on every normalised row that braking does not make worse (``A_i0 <= 0``; margin ``W(0)``),
-   the acceleration between ``a_min`` and that of ``u_RL`` and the steering fixed at that of ``u_RL``; solved
-   exactly in one variable for ``"fast"`` (:class:`~sb3_usdc.safety.qp.ExactSoftQP`), by the cvxpy problem
+   the acceleration between ``a_min`` and that of ``u_RL`` and the steering fixed: that of ``u_RL`` if it meets
+   the road rows for some such acceleration, else the solution of the hard QP of the road rows alone (the nearest
+   steering, within the lateral-acceleration limits, that keeps the ego on the road; u_RL's if that QP fails).
+   Solved exactly in one variable for ``"fast"`` (:class:`~sb3_usdc.safety.qp.ExactSoftQP`), by the cvxpy problem
    (Clarabel) for ``"cvxpy"``. The solution is accepted only if its soft objective is no worse than that of the
-   clipped ``u_RL`` and of the emergency action (a certificate against solvers that report success with a wrong
-   point).
-5. ``"emergency"``: full braking ``a_lon = a_min`` with the steering of ``u_RL``. Pure numpy, it cannot fail.
+   two ends of its acceleration range (a certificate against solvers that report success with a wrong point).
+5. ``"emergency"``: full braking ``a_lon = a_min`` with the soft stage's steering. Pure numpy, it cannot fail.
 
 A solution is accepted when its status is ``"optimal"`` or ``"inaccurate"``, it is finite, inside the box (to
 ``tol``) and, for the hard stages, violates no row by more than ``tol``.
@@ -34,6 +35,7 @@ from sb3_usdc.safety.qp import BACKENDS, CvxpyQP, ExactSoftQP, QPSolution, make_
 from sb3_usdc.safety.scene import Scene
 
 MARGIN_FORMS = ("multiplicative", "additive")
+SOFT_STEERINGS = ("road", "rl")
 STAGES = ("none", "hard", "relaxed", "soft", "emergency")
 
 
@@ -117,6 +119,8 @@ class SafetyFilter:
     :param soft_penalty: ``rho`` of the soft stage
     :param max_lateral_acceleration: largest lateral acceleration ``v^2 tan(delta) / L`` (m/s^2) of the filter's own
         steering (:meth:`steering_limits`); the steering of ``u_RL`` is always allowed; None: the whole box
+    :param soft_steering: steering of the ``soft`` and ``emergency`` stages: ``"road"`` (u_RL's where it meets the
+        road rows, else the nearest that does) or ``"rl"`` (always u_RL's, as before the road option existed)
     :param tol: acceptance tolerance on normalised rows and on the box
     """
 
@@ -134,12 +138,15 @@ class SafetyFilter:
         n_linearizations: int = 1,
         soft_penalty: float = 100.0,
         max_lateral_acceleration: float | None = 4.0,
+        soft_steering: str = "road",
         tol: float = 1e-6,
     ):
         if backend not in BACKENDS:
             raise ValueError(f"Unknown QP back-end {backend!r}, expected one of {BACKENDS}")
         if road_model not in ROAD_MODELS:
             raise ValueError(f"Unknown road model {road_model!r}, expected one of {ROAD_MODELS}")
+        if soft_steering not in SOFT_STEERINGS:
+            raise ValueError(f"Unknown soft_steering {soft_steering!r}, expected one of {SOFT_STEERINGS}")
         if margin_form not in MARGIN_FORMS:
             raise ValueError(f"Unknown margin form {margin_form!r}, expected one of {MARGIN_FORMS}")
         if n_obstacles < 0 or n_boundary < 0 or n_obstacles + n_boundary == 0:
@@ -166,6 +173,7 @@ class SafetyFilter:
         self.n_rows = 3 * n_obstacles + n_boundary
         self.soft_penalty = soft_penalty
         self.max_lateral_acceleration = max_lateral_acceleration
+        self.soft_steering = soft_steering
         self.tol = tol
         self.backend = make_backend(backend, self.n_rows, soft_penalty)
         # the soft stage: the cvxpy problem for the reference back-end, the exact one-variable solver otherwise
@@ -241,7 +249,9 @@ class SafetyFilter:
             if iteration > 0:
                 matrix, rhs = rows.linearize(nominal)
             matrix, rhs, norms = normalize_rows(matrix, rhs)
-            u, stage, margin, violation, spent = self._ladder(matrix, rhs, norms, low, high, target, w_full, w_plain, statuses)
+            u, stage, margin, violation, spent = self._ladder(
+                matrix, rhs, norms, ~pairs.is_obstacle, low, high, target, w_full, w_plain, statuses
+            )
             solve_time += spent
             residual = float(np.min(rows.values(u)) - margin)
             iterates.append((u, stage, margin, violation, residual))
@@ -275,6 +285,7 @@ class SafetyFilter:
         matrix: np.ndarray,
         rhs: np.ndarray,
         norms: np.ndarray,
+        road: np.ndarray,
         low: np.ndarray,
         high: np.ndarray,
         target: np.ndarray,
@@ -296,13 +307,19 @@ class SafetyFilter:
                 u = np.clip(solution.u, low, high)
                 return u, stage, margin, row_violation(matrix, b, u), spent
         plain = rhs + w_plain / norms
-        # no input meets every row: only slow down. The soft problem keeps the steering of u_RL and trades braking
+        # no input meets every row: only slow down. The soft problem fixes the steering and trades braking
         # (a_min <= a <= a_RL) against the L1 violation of the rows that braking does not make worse (A_i0 <= 0:
-        # obstacles ahead, kerbs). Free steering would buy the violation back with full lock (its weight in the
-        # rows grows with v^2) and throw the ego off its path at speed; the rows of a vehicle closing in from behind
+        # obstacles ahead, kerbs). Free steering would buy the obstacle rows' violation back with full lock (their
+        # weight grows with v^2) and throw the ego off its path at speed; the rows of a vehicle closing in from behind
         # (up to 9, more than those of the one ahead) would veto the braking or push the ego on into the box: that
-        # vehicle has to keep its distance (its rows are still reported in max_violation)
-        soft_low, soft_high = np.array([low[0], target[1]]), target.copy()
+        # vehicle has to keep its distance (its rows are still reported in max_violation). The steering is that of
+        # u_RL, or, where u_RL's steering breaks a road row, the nearest steering (within the lateral-acceleration
+        # limits) that meets every road row with some a in [a_min, a_RL]: braking with the wheels turned towards the
+        # kerb would leave the road.
+        steering = self._road_steering(matrix[road], plain[road], low, high, target, statuses)
+        spent += steering.solve_time
+        soft_low = np.array([low[0], steering.u[1]]) if steering.u is not None else np.array([low[0], target[1]])
+        soft_high = np.array([target[0], soft_low[1]])
         ahead = matrix[:, 0] <= 0.0
         soft_matrix, soft_rhs = matrix[ahead], plain[ahead]
         # rows violated (or satisfied) everywhere in that box only add a constant to the soft objective beyond these
@@ -313,18 +330,38 @@ class SafetyFilter:
         solution = self.soft_backend.solve_soft(soft_matrix, clipped, soft_low, soft_high, target)
         spent += solution.solve_time
         statuses.append(f"soft:{solution.raw_status}")
-        emergency = self.emergency_action(low, target)
+        emergency = self.emergency_action(low, soft_high)
         if self._accept(solution, np.zeros((0, 2)), np.zeros(0), soft_low, soft_high):
             u = np.clip(solution.u, soft_low, soft_high)
-            # certificate: the soft optimum cannot be worse than the two points we know (clipped u_RL, braking)
-            at_target, at_emergency, at_u = self._soft_objective(
-                soft_matrix, soft_rhs, target, np.stack([target, emergency, u])
+            # certificate: the soft optimum cannot be worse than the two points of its box we know (a_RL, braking)
+            at_rl, at_emergency, at_u = self._soft_objective(
+                soft_matrix, soft_rhs, target, np.stack([soft_high, emergency, u])
             )
-            best_known = min(at_target, at_emergency)
+            best_known = min(at_rl, at_emergency)
             if at_u <= best_known + 1e-6 * (1.0 + abs(best_known)):
                 return u, "soft", w_plain, row_violation(matrix, plain, u), spent
             statuses.append("soft:rejected")
         return emergency, "emergency", w_plain, row_violation(matrix, plain, emergency), spent
+
+    def _road_steering(
+        self, matrix: np.ndarray, rhs: np.ndarray, low: np.ndarray, high: np.ndarray, target: np.ndarray, statuses: list[str]
+    ) -> QPSolution:
+        """
+        The soft stage's steering: ``u_RL``'s where it meets the road rows for some ``a`` in ``[a_min, a_RL]``, else
+        the hard QP (E28) of the road rows alone over ``[a_min, a_RL] x`` the steering box (``u`` None where there are
+        no road rows or that QP has no accepted solution: the soft stage then keeps ``u_RL``'s steering).
+
+        :param matrix: the normalised road rows
+        :param rhs: their right-hand sides (margin ``W(0)``)
+        """
+        if self.soft_steering == "rl" or len(rhs) == 0:
+            return QPSolution(None, "optimal", 0.0, "u_RL's steering")
+        road_low, road_high = low, np.array([target[0], high[1]])
+        solution = self.backend.solve(matrix, rhs, road_low, road_high, target)
+        statuses.append(f"road:{solution.raw_status}")
+        if not self._accept(solution, matrix, rhs, road_low, road_high):
+            return QPSolution(None, solution.status, solution.solve_time, solution.raw_status)
+        return solution
 
     def _soft_objective(self, matrix: np.ndarray, rhs: np.ndarray, target: np.ndarray, points: np.ndarray) -> np.ndarray:
         """
@@ -339,7 +376,7 @@ class SafetyFilter:
 
     @staticmethod
     def emergency_action(low: np.ndarray, target: np.ndarray) -> np.ndarray:
-        """Full braking with the (clipped) steering of ``u_RL``."""
+        """Full braking with the steering of ``target`` (the soft stage's: u_RL's or the road-keeping one)."""
         return np.array([low[0], target[1]])
 
     def __repr__(self) -> str:

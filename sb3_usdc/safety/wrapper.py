@@ -91,7 +91,7 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
     :param estimator: uncertainty estimator (``evaluate(observation, actions) -> UncertaintyEstimate``)
     :param filter_kwargs: keyword arguments of :class:`~sb3_usdc.safety.filter.SafetyFilter` (``n_obstacles``,
         ``n_boundary``, ``decay``, ``gamma``, ``margin_form``, ``margin_gain``, ``constant_velocity``,
-        ``road_model``, ``backend``, ``n_linearizations``, ``soft_penalty``, ``max_lateral_acceleration``,
+        ``road_model``, ``backend``, ``n_linearizations``, ``soft_penalty``, ``max_lateral_acceleration``, ``soft_steering``,
         ``tol``); see ``docs/safety_filter.md``
     """
 
