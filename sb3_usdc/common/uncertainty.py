@@ -171,16 +171,11 @@ class UncertaintyTracker:
         return joint_uncertainty(sigma_au, sigma_eu, self.au.stats(), self.eu.stats())
 
     def update(self, sigma_au: np.ndarray, sigma_eu: np.ndarray) -> np.ndarray:
-        """
-        Compute sigma_JU with the current statistics, then add all three signals to their buffers and compute the
-        new statistics (here, once per update, rather than in the safety filter's next evaluation).
-        """
+        """Compute sigma_JU with the current statistics, then add all three signals to their buffers."""
         sigma_ju = self.joint(sigma_au, sigma_eu)
         self.au.add(sigma_au)
         self.eu.add(sigma_eu)
         self.ju.add(sigma_ju)
-        for buffer in (self.au, self.eu):
-            buffer.stats()
         return sigma_ju
 
 
