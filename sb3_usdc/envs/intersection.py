@@ -15,6 +15,7 @@ from highway_env.road.road import RoadNetwork
 from highway_env.vehicle.graphics import VehicleGraphics
 from highway_env.vehicle.kinematics import Vehicle
 
+from sb3_usdc.envs.junction import JunctionMap
 from sb3_usdc.envs.layout import ObservationLayout
 from sb3_usdc.envs.road import (
     ARM_LENGTH,
@@ -30,6 +31,7 @@ from sb3_usdc.envs.road import (
     rotation,
     route_for,
 )
+from sb3_usdc.envs.traffic import JunctionIDMVehicle, JunctionTraffic
 from sb3_usdc.envs.vehicles import (
     DynamicBicycleVehicle,
     FastIntersectionIDMVehicle,
@@ -39,6 +41,7 @@ from sb3_usdc.envs.vehicles import (
 from sb3_usdc.safety.scene import Scene
 
 TASK_CHOICES = (*TURNS, "random")
+TRAFFIC_MODELS = ("junction", "highway-env")
 EGO_DYNAMICS = {"kinematic": KinematicBicycleVehicle, "dynamic": DynamicBicycleVehicle}
 
 # Observation normalisation scales (docs/environment.md, "Observation")
@@ -134,10 +137,13 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
                 "policy_frequency": 5,  # [Hz]
                 "duration": 20.0,  # [s]
                 "initial_vehicle_count": 10,
+                "initial_exit_share": 0.0,  # share of the initial vehicles placed on exit lanes (past the junction)
                 "spawn_probability": 0.1,  # per policy step at 5 Hz, rescaled for other policy frequencies
                 "vehicle_speed_range": [6.0, 10.0],  # [m/s]
-                "other_vehicles_type": "sb3_usdc.envs.vehicles.IntersectionIDMVehicle",
-                "yield_horizon": 2.0,  # [s]
+                "traffic_model": "junction",  # or "highway-env" (its RegulatedRoad yielding, as before)
+                "other_vehicles_type": None,  # None: the traffic model's own vehicle class
+                "yield_horizon": 2.0,  # [s] ("highway-env" traffic model only)
+                "crash_clear_time": 2.0,  # [s] crashed surrounding vehicles leave the road after this time
                 "ego_dynamics": "kinematic",  # E23, or "dynamic" for highway-env's BicycleVehicle
                 "ego_speed_range": [5.0, 9.0],  # [m/s]
                 "ego_longitudinal_range": [60.0, 80.0],  # [m] along the 100 m incoming lane
@@ -201,12 +207,19 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
             raise ValueError(f"steering_range must not be empty, got {config['steering_range']!r}")
         if not 0.0 <= config["spawn_probability"] <= 1.0:
             raise ValueError(f"spawn_probability must be in [0, 1], got {config['spawn_probability']!r}")
+        if not 0.0 <= config["initial_exit_share"] <= 1.0:
+            raise ValueError(f"initial_exit_share must be in [0, 1], got {config['initial_exit_share']!r}")
         if config["initial_vehicle_count"] < 0 or config["duration"] <= 0:
             raise ValueError("initial_vehicle_count must be >= 0 and duration > 0")
         weight = config["destination_reward_weight"]
         if not (np.isfinite(weight) and weight >= 0.0):
             raise ValueError(f"destination_reward_weight must be finite and >= 0 (a cost on the distance), got {weight!r}")
-        utils.class_from_path(config["other_vehicles_type"])
+        if config["traffic_model"] not in TRAFFIC_MODELS:
+            valid = ", ".join(map(repr, TRAFFIC_MODELS))
+            raise ValueError(f"unknown traffic_model {config['traffic_model']!r}, valid ones are {valid}")
+        if not config["crash_clear_time"] >= 0.0:
+            raise ValueError(f"crash_clear_time must be >= 0 (s), got {config['crash_clear_time']!r}")
+        self._vehicle_type()
 
     @property
     def action_low(self) -> np.ndarray:
@@ -255,6 +268,7 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
         if type(getattr(self, "_network", None)) is not network_class:  # the lanes never change: build them once
             self._network = make_network(network_class)
             self.drivable_area = DrivableArea()
+            self.junction = JunctionMap(self._network)
         road_class = FastIntersectionRoad if fast else IntersectionRoad
         self.road = road_class(
             network=self._network,
@@ -262,6 +276,7 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
             record_history=self.config["show_trajectories"],
             neighbour_vehicles_connected_lanes=self.config["neighbour_vehicles_connected_lanes"],
             yield_horizon=self.config["yield_horizon"],
+            traffic=JunctionTraffic(self.junction) if self.config["traffic_model"] == "junction" else None,
         )
         rng = self.np_random
         self.task = TURNS[rng.integers(3)] if self.config["task"] == "random" else self.config["task"]
@@ -276,6 +291,7 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
             rng.uniform(*self.config["ego_speed_range"]),
         )
         ego.route = list(route)
+        ego.route_key = tuple(route)
         ego.color = VehicleGraphics.EGO_COLOR
         self.frame_heading = ego_lane.heading_at(0.0)  # observation frame F: x along the ego's approach direction
         cos_h, sin_h = np.cos(self.frame_heading), np.sin(self.frame_heading)
@@ -290,8 +306,9 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
         self.exit_arm = exit_arm(EGO_ARM, self.task)
 
         for _ in range(self.config["initial_vehicle_count"]):
+            on_exit = bool(rng.uniform() < self.config["initial_exit_share"])
             for _attempt in range(20):
-                if self._spawn_vehicle((0.0, ARM_LENGTH - 10.0), avoid=ego) is not None:
+                if self._spawn_vehicle((0.0, ARM_LENGTH - 10.0), avoid=ego, on_exit=on_exit) is not None:
                     break
         self.road.vehicles.append(ego)
         self.controlled_vehicles = [ego]
@@ -306,14 +323,16 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
         avoid: Vehicle | None = None,
         min_gap: float = 15.0,
         ego_clearance: float = 20.0,
+        on_exit: bool = False,
     ) -> Vehicle | None:
         """
         Try to place one surrounding vehicle on a random route at a random speed.
 
-        :param longitudinal_range: range of the position along the incoming lane (m)
+        :param longitudinal_range: range of the position along the incoming lane (or the exit lane) (m)
         :param avoid: a vehicle not yet on the road to keep ``ego_clearance`` away from
         :param min_gap: minimum distance to every vehicle on the road (m)
         :param ego_clearance: minimum distance to ``avoid`` (m)
+        :param on_exit: place it on the route's exit lane (past the junction) instead of its incoming lane
         :return: the vehicle, or None when the spot was taken
         """
         rng = self.np_random
@@ -323,21 +342,39 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
         route = route_for(arm, turn, lane_id)
         longitudinal = rng.uniform(*longitudinal_range)
         speed = rng.uniform(*self.config["vehicle_speed_range"])
-        vehicle_type = utils.class_from_path(self.config["other_vehicles_type"])
-        if self.config["fast_paths"] and vehicle_type is IntersectionIDMVehicle:
-            vehicle_type = FastIntersectionIDMVehicle
-        vehicle = vehicle_type.make_on_lane(self.road, route[0], longitudinal=longitudinal, speed=speed)
+        start = 2 if on_exit else 0
+        vehicle = self._vehicle_type().make_on_lane(self.road, route[start], longitudinal=longitudinal, speed=speed)
         if any(np.linalg.norm(v.position - vehicle.position) < min_gap for v in self.road.vehicles):
             return None
         if avoid is not None and np.linalg.norm(avoid.position - vehicle.position) < ego_clearance:
             return None
-        vehicle.route = list(route)
+        vehicle.route = list(route[start:])
+        vehicle.route_key = tuple(route)
         vehicle.randomize_behavior()
         self.road.vehicles.append(vehicle)
         return vehicle
 
+    def _vehicle_type(self) -> type[Vehicle]:
+        """Class of the surrounding vehicles: ``other_vehicles_type``, or the traffic model's own."""
+        path = self.config["other_vehicles_type"]
+        if path is not None:
+            vehicle_type = utils.class_from_path(path)
+        elif self.config["traffic_model"] == "junction":
+            vehicle_type = JunctionIDMVehicle
+        else:
+            vehicle_type = IntersectionIDMVehicle
+        if self.config["fast_paths"] and vehicle_type is IntersectionIDMVehicle:
+            vehicle_type = FastIntersectionIDMVehicle
+        return vehicle_type
+
     def _clear_vehicles(self) -> None:
-        """Remove surrounding vehicles near the end of their exit lane (as highway-env's intersection)."""
+        """
+        Remove surrounding vehicles near the end of their exit lane (as highway-env's intersection), and those that
+        crashed ``crash_clear_time`` ago or more (wrecks are towed instead of blocking the junction).
+        """
+        for v in self.road.vehicles:
+            if v.crashed and getattr(v, "crash_time", None) is None:
+                v.crash_time = self.time
 
         def is_leaving(vehicle: Vehicle) -> bool:
             return (
@@ -346,8 +383,13 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
                 and vehicle.lane.local_coordinates(vehicle.position)[0] >= vehicle.lane.length - 4 * vehicle.LENGTH
             )
 
+        def is_towed(vehicle: Vehicle) -> bool:
+            return vehicle.crashed and self.time - vehicle.crash_time >= self.config["crash_clear_time"] - 1e-9
+
         self.road.vehicles = [
-            v for v in self.road.vehicles if v in self.controlled_vehicles or not (is_leaving(v) or v.route is None)
+            v
+            for v in self.road.vehicles
+            if v in self.controlled_vehicles or not (is_leaving(v) or is_towed(v) or v.route is None)
         ]
 
     # ------------------------------------------------------------------ step

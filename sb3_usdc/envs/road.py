@@ -289,9 +289,21 @@ class IntersectionRoad(RegulatedRoad):
 
     PREDICTION_STEP = 0.25
 
-    def __init__(self, *args, yield_horizon: float = 2.0, **kwargs) -> None:
+    def __init__(self, *args, yield_horizon: float = 2.0, traffic=None, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self.yield_horizon = yield_horizon
+        self.traffic = traffic
+
+    def act(self) -> None:
+        """Update the junction traffic model (when there is one), then let every vehicle decide its action."""
+        if self.traffic is not None:
+            self.traffic.update(self.vehicles)
+        super().act()
+
+    def enforce_road_rules(self) -> None:
+        """highway-env's right-of-way rules, unless the junction traffic model (``traffic.py``) decides yielding."""
+        if self.traffic is None:
+            super().enforce_road_rules()
 
     def is_conflict_possible(self, v1: ControlledVehicle, v2: ControlledVehicle) -> bool:
         """Stock conflict check, with the horizon extended by one step so that ``yield_horizon`` is included."""
@@ -410,6 +422,8 @@ class FastIntersectionRoad(IntersectionRoad):
 
     def enforce_road_rules(self) -> None:
         """Find conflicts and resolve them by assigning yielding vehicles and stopping them (as the stock method)."""
+        if self.traffic is not None:
+            return
         for v in self.vehicles:
             if getattr(v, "is_yielding", False):
                 if v.yield_timer >= self.YIELD_DURATION * self.REGULATION_FREQUENCY:

@@ -1,0 +1,299 @@
+"""Junction traffic model: IDM along the route, with right-of-way gap acceptance and vehicles that never drive into
+the space another vehicle occupies (the paper's "improved IDM", made explicit; ``docs/environment.md``, "Traffic").
+
+Per simulation frame, :class:`JunctionTraffic` (owned by the road) computes for every surrounding vehicle the
+nearest thing ahead of it on its own route:
+
+* **Path obstacles**: any vehicle (the ego included, stopped or moving, anywhere) one of whose three circles lies on
+  the vehicle's path ahead (centre-line distance below :data:`PATH_HALF_WIDTH`), with its speed along the path; and,
+  for vehicles already inside the box, the same test on their circles predicted at constant velocity for
+  :data:`PREDICTION_TIMES` ("about to occupy"), as stopped obstacles. When two vehicles block each other, the one that
+  would reach the other later yields.
+* **Right of way**: a vehicle that has not entered the box and can still stop before it stops at its stop line while
+  a foe with the right of way (higher priority of its box lane, already in the box, or equal priority and earlier)
+  would occupy their conflict zone (``junction.JunctionMap``) within :data:`YIELD_MARGIN` of its own occupancy,
+  estimated with :func:`junction.travel_time`. Once in the box (or unable to stop) it is committed and keeps going.
+
+:class:`JunctionIDMVehicle` follows its route with highway-env's lane-keeping controller and the IDM with that
+leader (gap from its front bumper), never reverses, and changes no lanes (its route fixes them).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from highway_env.vehicle.kinematics import Vehicle
+
+from sb3_usdc.envs.junction import JunctionMap, RoutePath, travel_time
+from sb3_usdc.envs.road import SPEED_LIMIT
+from sb3_usdc.envs.vehicles import FastIntersectionIDMVehicle
+
+CIRCLE_OFFSETS = np.array([-1.0, 0.0, 1.0]) * Vehicle.LENGTH / 3
+"""Three equal circles covering a 5 m x 2 m vehicle, offsets from its centre along the heading (m)."""
+CIRCLE_RADIUS = float(np.hypot(Vehicle.LENGTH / 6, Vehicle.WIDTH / 2))
+PATH_HALF_WIDTH = Vehicle.WIDTH / 2 + CIRCLE_RADIUS + 0.2
+"""A circle centre closer than this to a vehicle's path is on its path (m): half its width, the radius, 0.2 m."""
+PREDICTION_TIMES = (0.5, 1.0, 1.5)
+"""Prediction times of vehicles in the box for the "about to occupy" test (s)."""
+STOP_BRAKING = 5.0
+"""Deceleration with which a vehicle must be able to stop before its stop line to still yield (m/s^2)."""
+STOP_LINE_GAP = 0.5
+"""Yielding vehicles stop this far before the stop line (m)."""
+YIELD_MARGIN = 1.0
+"""Time margin between the occupancies of a conflict zone by a yielding vehicle and a foe (s)."""
+YIELD_LOOKAHEAD = 35.0
+"""Vehicles further than this from their stop line make no right-of-way decision yet (m)."""
+FOE_HORIZON = 8.0
+"""Foes that would reach the conflict zone later than this are ignored (s)."""
+SLOW_ACCELERATION = 2.0
+"""Acceleration assumed for a yielding vehicle's own crossing and a foe's departure (m/s^2; slow: long occupancy)."""
+FAST_ACCELERATION = 4.0
+"""Acceleration assumed for the arrival of a slow foe (m/s^2; fast: early arrival)."""
+FOE_CRUISE_SPEED = 6.0
+"""A foe is assumed to speed up to this speed (the lowest IDM target speed) when slower, and to keep its speed when
+faster (m/s)."""
+
+
+def predicted_circles(circles: np.ndarray, velocities: np.ndarray) -> np.ndarray:
+    """
+    Circle centres at constant velocity after each of :data:`PREDICTION_TIMES`.
+
+    :param circles: circle centres, shape (n, 3, 2)
+    :param velocities: velocities over ground, shape (n, 2)
+    :return: predicted centres, shape (len(PREDICTION_TIMES), n, 3, 2)
+    """
+    times = np.array(PREDICTION_TIMES)[:, None, None, None]
+    return circles[None] + times * velocities[None, :, None, :]
+
+
+def path_obstacles(
+    path: RoutePath,
+    arc: float,
+    circle_arcs: np.ndarray,
+    circle_laterals: np.ndarray,
+    velocities: np.ndarray,
+    predicted: np.ndarray,
+    predicted_arcs: np.ndarray,
+    predicted_laterals: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """
+    What of each vehicle lies ahead on a path: the gap to it and its speed along the path.
+
+    A vehicle is in the way when one of its circles has its centre within :data:`PATH_HALF_WIDTH` of the path ahead
+    of ``arc``; vehicles flagged in ``predicted`` that are not in the way now are also tested at their constant-velocity
+    positions (:func:`predicted_circles`) and count as stopped obstacles there ("about to occupy").
+
+    :param path: the path
+    :param arc: arc length of the centre of the vehicle that drives along ``path`` (m)
+    :param circle_arcs: arc lengths of the other vehicles' circle centres projected on ``path``, shape (n, 3)
+    :param circle_laterals: their distances from the path, shape (n, 3)
+    :param velocities: the vehicles' velocities over ground, shape (n, 2)
+    :param predicted: which vehicles were predicted, shape (n,)
+    :param predicted_arcs: projections of the predicted circles of those vehicles, shape (T, predicted.sum(), 3)
+    :param predicted_laterals: their distances from the path, same shape
+    :return: gaps from the front bumper (m; inf where not in the way) and speeds along the path (m/s, >= 0), shapes (n,)
+    """
+    front = arc + Vehicle.LENGTH / 2
+    gaps, speeds = np.full(len(circle_arcs), np.inf), np.zeros(len(circle_arcs))
+    on_path = (circle_laterals < PATH_HALF_WIDTH) & (circle_arcs > arc)
+    hit = on_path.any(axis=1)
+    if hit.any():
+        first = np.where(on_path, circle_arcs, np.inf).min(axis=1)[hit]
+        gaps[hit] = first - CIRCLE_RADIUS - front
+        speeds[hit] = np.maximum(np.einsum("kj,kj->k", velocities[hit], path.tangent_at(first)), 0.0)
+    if predicted_arcs.size:
+        on_future = (predicted_laterals < PATH_HALF_WIDTH) & (predicted_arcs > arc)
+        future_gaps = np.where(on_future, predicted_arcs - CIRCLE_RADIUS - front, np.inf).min(axis=(0, 2))
+        rows = np.flatnonzero(predicted)
+        free = ~hit[rows]
+        gaps[rows[free]] = future_gaps[free]
+    return gaps, speeds
+
+
+def is_committed(path: RoutePath, arc: float, speed: float) -> bool:
+    """Whether a vehicle at ``arc`` (its centre) is in the box or too fast to stop before it (:data:`STOP_BRAKING`)."""
+    front = arc + Vehicle.LENGTH / 2
+    return front >= path.box_entry or speed**2 / (2 * STOP_BRAKING) > path.box_entry - front
+
+
+def has_right_of_way(path: RoutePath, arc: float, speed: float, foe_path: RoutePath, foe_arc: float, foe_speed: float) -> bool:
+    """
+    Whether a foe that is not committed has the right of way: a higher priority of its box lane, or an equal priority
+    and an earlier arrival at its stop line (at the current speeds, at least 1 m/s). Exact ties go to the foe.
+    """
+    if foe_path.priority != path.priority:
+        return foe_path.priority > path.priority
+    own_eta = (path.box_entry - arc) / max(speed, 1.0)
+    foe_eta = (foe_path.box_entry - foe_arc) / max(foe_speed, 1.0)
+    return foe_eta <= own_eta
+
+
+def zone_conflict(
+    junction: JunctionMap,
+    path: RoutePath,
+    arc: float,
+    speed: float,
+    foe_path: RoutePath,
+    foe_arc: float,
+    foe_speed: float,
+    acceleration: float = SLOW_ACCELERATION,
+    margin: float = YIELD_MARGIN,
+) -> bool:
+    """
+    Whether a vehicle entering now and a foe would occupy their conflict zone within ``margin`` of each other.
+
+    The vehicle's own crossing assumes ``acceleration`` up to the speed limit, the foe's arrival
+    :data:`FAST_ACCELERATION` up to :data:`FOE_CRUISE_SPEED` and its departure :data:`SLOW_ACCELERATION` (the widest
+    foe window); foes more than :data:`FOE_HORIZON` away are ignored.
+
+    :param acceleration: the vehicle's own acceleration while it crosses (m/s^2)
+    :param margin: time margin between the two occupancies (s)
+    """
+    zone = junction.zone(path.route, foe_path.route)
+    if zone is None:
+        return False
+    foe_zone = junction.zone(foe_path.route, path.route)
+    half = Vehicle.LENGTH / 2
+    if foe_arc - half > foe_zone[1] or arc - half > zone[1]:
+        return False  # one of them has left the zone
+    foe_in = travel_time(foe_zone[0] - foe_arc - half, foe_speed, FAST_ACCELERATION, FOE_CRUISE_SPEED)
+    if foe_in > FOE_HORIZON:
+        return False
+    foe_out = travel_time(foe_zone[1] - foe_arc + half, foe_speed, SLOW_ACCELERATION, SPEED_LIMIT)
+    own_in = travel_time(zone[0] - arc - half, speed, acceleration, SPEED_LIMIT)
+    own_out = travel_time(zone[1] - arc + half, speed, acceleration, SPEED_LIMIT)
+    return bool(own_in < foe_out + margin and foe_in < own_out + margin)
+
+
+class JunctionTraffic:
+    """
+    Leaders and right-of-way decisions of the surrounding vehicles, recomputed once per simulation frame.
+
+    Every vehicle that takes part carries ``route_key`` (its full route, a key of ``junction.paths``); vehicles whose
+    class sets ``follows_junction_traffic`` are commanded, the others (the ego) are obstacles and foes only.
+
+    :param junction: the junction map of the road network
+    """
+
+    def __init__(self, junction: JunctionMap) -> None:
+        self.junction = junction
+        self._leaders: dict[int, tuple[float, float]] = {}
+        self._yielding: set[int] = set()
+
+    def leader(self, vehicle: Vehicle) -> tuple[float, float] | None:
+        """
+        The nearest obstacle on ``vehicle``'s path found by the last :meth:`update`.
+
+        :return: (gap from the front bumper (m), obstacle speed along the path (m/s)), or None when the way is free
+        """
+        return self._leaders.get(id(vehicle))
+
+    def is_yielding(self, vehicle: Vehicle) -> bool:
+        """Whether ``vehicle`` was stopping for a foe at its stop line at the last :meth:`update`."""
+        return id(vehicle) in self._yielding
+
+    def update(self, vehicles: list[Vehicle]) -> None:
+        """
+        Recompute the leader of every commanded vehicle (positions are frozen while vehicles act).
+
+        :param vehicles: all vehicles on the road
+        """
+        members = [v for v in vehicles if getattr(v, "route_key", None) in self.junction.paths]
+        paths = [self.junction.paths[v.route_key] for v in members]
+        rows = [self.junction.index[v.route_key] for v in members]
+        n = len(members)
+        centres = np.array([v.position for v in members]).reshape(n, 2)
+        directions = np.array([v.direction for v in members]).reshape(n, 2)
+        velocities = np.array([v.velocity for v in members]).reshape(n, 2)
+        speeds = np.array([max(v.speed, 0.0) for v in members])
+        circles = centres[:, None, :] + CIRCLE_OFFSETS[None, :, None] * directions[:, None, :]
+        centre_arcs, _ = self.junction.project_all(centres)
+        arcs = centre_arcs[rows, np.arange(n)]
+        in_box = np.array(
+            [arc + Vehicle.LENGTH / 2 >= p.box_entry and arc <= p.box_exit for arc, p in zip(arcs, paths, strict=True)]
+        )
+        committed = [is_committed(p, arc, speed) for p, arc, speed in zip(paths, arcs, speeds, strict=True)]
+        commanded = [i for i, v in enumerate(members) if getattr(v, "follows_junction_traffic", False)]
+        future = predicted_circles(circles[in_box], velocities[in_box])
+        points = np.concatenate([circles.reshape(-1, 2), future.reshape(-1, 2)])
+        all_arcs, all_laterals = self.junction.project_all(points) if n else (np.zeros((0, 0)), np.zeros((0, 0)))
+        current, shape = 3 * n, future.shape[:-1]
+        gaps = np.full((n, n), np.inf)
+        lead_speeds = np.zeros((n, n))
+        for i in commanded:
+            row = rows[i]
+            gaps[i], lead_speeds[i] = path_obstacles(
+                paths[i],
+                arcs[i],
+                all_arcs[row, :current].reshape(n, 3),
+                all_laterals[row, :current].reshape(n, 3),
+                velocities,
+                in_box,
+                all_arcs[row, current:].reshape(shape),
+                all_laterals[row, current:].reshape(shape),
+            )
+            gaps[i, i] = np.inf
+        # Mutual blocking: the vehicle that would reach the other later yields
+        times = np.maximum(gaps, 0.0) / np.maximum(speeds, 1.0)[:, None]
+        mutual = np.isfinite(gaps) & np.isfinite(gaps.T)
+        index = np.arange(n)
+        later = (times > times.T) | ((times == times.T) & (index[:, None] > index[None, :]))
+        gaps = np.where(mutual & ~later, np.inf, gaps)
+
+        leaders, yielding = {}, set()
+        for i in commanded:
+            vehicle, path = members[i], paths[i]
+            j = int(np.argmin(gaps[i])) if n else 0
+            best = (float(gaps[i, j]), float(lead_speeds[i, j])) if n and np.isfinite(gaps[i, j]) else None
+            to_line = path.box_entry - STOP_LINE_GAP - (arcs[i] + Vehicle.LENGTH / 2)
+            decides = to_line <= YIELD_LOOKAHEAD and (id(vehicle) in self._yielding or not committed[i])
+            if decides and any(
+                (committed[j] or has_right_of_way(path, arcs[i], speeds[i], paths[j], arcs[j], speeds[j]))
+                and zone_conflict(self.junction, path, arcs[i], speeds[i], paths[j], arcs[j], speeds[j])
+                for j in range(n)
+                if j != i
+            ):
+                yielding.add(id(vehicle))
+                if best is None or to_line < best[0]:
+                    best = (max(to_line, 0.0), 0.0)
+            if best is not None:
+                leaders[id(vehicle)] = best
+        self._leaders, self._yielding = leaders, yielding
+
+
+class JunctionIDMVehicle(FastIntersectionIDMVehicle):
+    """
+    Surrounding vehicle of the junction traffic model: lane keeping along its route, IDM on the leader that the road's
+    :class:`JunctionTraffic` found (path obstacles, or its stop line while it yields), no lane changes, no reversing.
+
+    The IDM gap is measured from the front bumper, so the jam distance is :attr:`JAM_DISTANCE` (highway-env's
+    centre-to-centre ``DISTANCE_WANTED`` of 7 m less one vehicle length).
+    """
+
+    JAM_DISTANCE = FastIntersectionIDMVehicle.DISTANCE_WANTED - Vehicle.LENGTH
+    MIN_SPEED = 0.0
+    follows_junction_traffic = True
+
+    def act(self, action: dict | str | None = None) -> None:
+        """Lane keeping on the route and the IDM acceleration towards the junction leader."""
+        if self.crashed:
+            return
+        self.follow_road()
+        steering = self.steering_control(self.target_lane_index)
+        leader = self.road.traffic.leader(self)
+        acceleration = self.COMFORT_ACC_MAX * (1.0 - (self.speed / max(self.target_speed, 1e-3)) ** self.DELTA)
+        if leader is not None:
+            gap, leader_speed = leader
+            ab = -self.COMFORT_ACC_MAX * self.COMFORT_ACC_MIN
+            desired = (
+                self.JAM_DISTANCE
+                + self.speed * self.TIME_WANTED
+                + self.speed * (self.speed - leader_speed) / (2 * np.sqrt(ab))
+            )
+            acceleration -= self.COMFORT_ACC_MAX * (max(desired, 0.0) / max(gap, 0.05)) ** 2
+        acceleration = min(max(acceleration, -self.ACC_MAX), self.ACC_MAX)
+        Vehicle.act(self, {"steering": steering, "acceleration": acceleration})
+
+    def step(self, dt: float) -> None:
+        """highway-env's step, then the speed clamped at zero (the IDM's braking never reverses the vehicle)."""
+        super().step(dt)
+        self.speed = max(self.speed, 0.0)
