@@ -2,9 +2,11 @@
 Environment stepping speed: stock highway-env ``intersection-v1`` beside ``sb3_usdc/Intersection-v0`` on its plain
 (stock highway-env code paths) and fast paths, measured side by side in one run.
 
-Usage::
+Usage (``PYTHONPATH=.`` measures this checkout: otherwise ``sys.path`` starts at ``benchmarks/`` and the installed
+``sb3_usdc`` is imported, whichever tree it points to; the first line printed names the one measured)::
 
-    python benchmarks/env_speed.py [--steps 150] [--rounds 5] [--policy-frequencies 5 10] [--simulation-frequency 10]
+    PYTHONPATH=. python benchmarks/env_speed.py [--steps 150] [--rounds 5] [--policy-frequencies 5 10] \
+        [--simulation-frequency 10]
 
 Every environment is stepped for ``--steps`` control steps with seeded random actions, resetting (seeded) when an
 episode ends (reset time is included since training pays it too); the environments take turns in ``--rounds``
@@ -14,14 +16,18 @@ interleaved rounds so that load changes on a shared machine affect them alike. P
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import time
 import warnings
+from pathlib import Path
 
 import gymnasium as gym
 import highway_env  # noqa: F401  (registers intersection-v1)
 import numpy as np
 
+import sb3_usdc
 from sb3_usdc.envs import ENV_ID, register_envs
+from sb3_usdc.envs.fast_paths import fast_paths_available
 
 
 class Runner:
@@ -101,6 +107,8 @@ def main() -> None:
             ratio = None if name.startswith("stock") else runner.speed / plain
             rows.append((name, policy_frequency, simulation_frequency, runner.speed, runner.mean_vehicles, ratio))
 
+    fast = "fast paths available" if fast_paths_available() else "fast paths fall back to the stock paths"
+    print(f"sb3_usdc from {Path(sb3_usdc.__file__).parent}, highway-env {importlib.metadata.version('highway-env')} ({fast})")
     print(f"steps per environment: {args.steps} in {args.rounds} interleaved rounds, seed {args.seed}\n")
     print("| environment | policy Hz | simulation Hz | mean vehicles | steps/s | fast / plain |")
     print("|---|---|---|---|---|---|")

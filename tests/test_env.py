@@ -1,6 +1,8 @@
 """Tests of the unsignalized intersection environment (sb3_usdc/envs)."""
 
 import copy
+import importlib.metadata
+import warnings
 
 import gymnasium as gym
 import numpy as np
@@ -9,9 +11,9 @@ from highway_env.road.road import RoadNetwork
 from highway_env.vehicle.kinematics import Vehicle
 from stable_baselines3.common.env_checker import check_env
 
-from sb3_usdc.envs import ENV_ID, ObservationLayout, UnsignalizedIntersectionEnv, register_envs
+from sb3_usdc.envs import ENV_ID, ObservationLayout, UnsignalizedIntersectionEnv, fast_paths, register_envs
 from sb3_usdc.envs.intersection import CIRCLE_RADIUS
-from sb3_usdc.envs.road import DrivableArea, FastRoadNetwork, make_network, route_for
+from sb3_usdc.envs.road import DrivableArea, FastRoadNetwork, IntersectionRoad, make_network, route_for
 from sb3_usdc.envs.vehicles import IntersectionIDMVehicle
 from sb3_usdc.safety.scene import Scene
 
@@ -101,6 +103,39 @@ def test_closest_lane_matches_stock():
     lane = stock.get_lane(("o0", "ir0", 1))
     end = lane.position(lane.length, 0)
     assert fast.get_closest_lane_index(end, lane.heading_at(0)) == stock.get_closest_lane_index(end, lane.heading_at(0))
+
+
+def test_fast_paths_module_and_reexports():
+    from sb3_usdc.envs import road, vehicles
+
+    assert road.FastRoadNetwork is fast_paths.FastRoadNetwork and road.FastIntersectionRoad is fast_paths.FastIntersectionRoad
+    assert vehicles.FastIntersectionIDMVehicle is fast_paths.FastIntersectionIDMVehicle
+    assert importlib.metadata.version("highway-env") in fast_paths.MIRRORED_VERSIONS  # the fast paths run in this suite
+    env = make_env()
+    assert env.use_fast_paths and isinstance(env.road, fast_paths.FastIntersectionRoad)
+
+
+@pytest.fixture
+def other_highway_env_version(monkeypatch):
+    """Pretend that highway-env 1.13.0 is installed (fast_paths_available() is cached per process: cleared around)."""
+    real_version = importlib.metadata.version
+    monkeypatch.setattr(importlib.metadata, "version", lambda name: "1.13.0" if name == "highway-env" else real_version(name))
+    fast_paths.fast_paths_available.cache_clear()
+    yield
+    fast_paths.fast_paths_available.cache_clear()
+
+
+def test_fast_paths_fall_back_on_another_highway_env_version(other_highway_env_version):
+    with pytest.warns(UserWarning, match="highway-env 1.13.0 is installed: running the stock highway-env code paths"):
+        env = make_env(fast_paths=True)
+    assert not env.use_fast_paths and type(env.road) is IntersectionRoad and type(env.road.network) is RoadNetwork
+    assert all(type(v) is IntersectionIDMVehicle for v in env.road.vehicles if v is not env.vehicle)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # warned once per process
+        fallback = rollout(make_env(fast_paths=True), seed=11, steps=15)
+    plain = rollout(make_env(fast_paths=False), seed=11, steps=15)
+    np.testing.assert_array_equal(np.array(fallback[0]), np.array(plain[0]))
+    assert fallback[1] == plain[1]
 
 
 def test_ego_follows_e23():

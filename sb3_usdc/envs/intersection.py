@@ -15,6 +15,7 @@ from highway_env.road.road import RoadNetwork
 from highway_env.vehicle.graphics import VehicleGraphics
 from highway_env.vehicle.kinematics import Vehicle
 
+from sb3_usdc.envs.fast_paths import FastIntersectionIDMVehicle, FastIntersectionRoad, FastRoadNetwork, fast_paths_available
 from sb3_usdc.envs.layout import ObservationLayout
 from sb3_usdc.envs.road import (
     ARM_LENGTH,
@@ -22,20 +23,13 @@ from sb3_usdc.envs.road import (
     LANE_WIDTH,
     TURNS,
     DrivableArea,
-    FastIntersectionRoad,
-    FastRoadNetwork,
     IntersectionRoad,
     exit_arm,
     make_network,
     rotation,
     route_for,
 )
-from sb3_usdc.envs.vehicles import (
-    DynamicBicycleVehicle,
-    FastIntersectionIDMVehicle,
-    IntersectionIDMVehicle,
-    KinematicBicycleVehicle,
-)
+from sb3_usdc.envs.vehicles import DynamicBicycleVehicle, IntersectionIDMVehicle, KinematicBicycleVehicle
 from sb3_usdc.safety.scene import Scene
 
 TASK_CHOICES = (*TURNS, "random")
@@ -223,6 +217,11 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
         """Duration of one control step (s)."""
         return 1.0 / self.config["policy_frequency"]
 
+    @property
+    def use_fast_paths(self) -> bool:
+        """Whether the fast paths run: config ``fast_paths`` and an installed highway-env they mirror (``fast_paths.py``)."""
+        return bool(self.config["fast_paths"]) and fast_paths_available()
+
     # ------------------------------------------------------------------ reset
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
@@ -250,7 +249,7 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
         return obs, info
 
     def _reset(self) -> None:
-        fast = self.config["fast_paths"]
+        fast = self.use_fast_paths
         network_class = FastRoadNetwork if fast else RoadNetwork
         if type(getattr(self, "_network", None)) is not network_class:  # the lanes never change: build them once
             self._network = make_network(network_class)
@@ -324,7 +323,7 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
         longitudinal = rng.uniform(*longitudinal_range)
         speed = rng.uniform(*self.config["vehicle_speed_range"])
         vehicle_type = utils.class_from_path(self.config["other_vehicles_type"])
-        if self.config["fast_paths"] and vehicle_type is IntersectionIDMVehicle:
+        if self.use_fast_paths and vehicle_type is IntersectionIDMVehicle:
             vehicle_type = FastIntersectionIDMVehicle
         vehicle = vehicle_type.make_on_lane(self.road, route[0], longitudinal=longitudinal, speed=speed)
         if any(np.linalg.norm(v.position - vehicle.position) < min_gap for v in self.road.vehicles):
@@ -513,7 +512,7 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
         n = self.config["n_vehicles"]
         if not others:
             return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
-        if self.config["fast_paths"]:
+        if self.use_fast_paths:
             positions = np.array([v.position for v in others])
             distances = np.linalg.norm(positions - ego.position, axis=1)
             order = [i for i in np.argsort(distances, kind="stable") if distances[i] < self.config["perception_distance"]][:n]

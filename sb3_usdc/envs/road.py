@@ -1,4 +1,4 @@
-"""Road of the four-lane unsignalized intersection, its drivable area, and fast drop-in replacements for hot paths.
+"""Road of the four-lane unsignalized intersection and its drivable area (fast paths: ``fast_paths.py``).
 
 Geometry (world frame of highway-env, metres; arm ``c`` is arm 0 rotated by ``c * 90`` degrees):
 
@@ -18,13 +18,13 @@ Geometry (world frame of highway-env, metres; arm ``c`` is arm 0 rotated by ``c 
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
-from highway_env import utils
 from highway_env.road.lane import AbstractLane, CircularLane, LineType, StraightLane
 from highway_env.road.regulation import RegulatedRoad
 from highway_env.road.road import LaneIndex, RoadNetwork
-from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle
-from highway_env.vehicle.objects import Landmark
+from highway_env.vehicle.controller import ControlledVehicle
 
 LANE_WIDTH = AbstractLane.DEFAULT_WIDTH
 """Lane width ``w`` (m)."""
@@ -71,7 +71,7 @@ def make_network(network_class: type[RoadNetwork] = RoadNetwork) -> RoadNetwork:
     """
     Build the road network of the bidirectional four-lane intersection (see the module docstring).
 
-    :param network_class: :class:`RoadNetwork` or a subclass such as :class:`FastRoadNetwork`
+    :param network_class: :class:`RoadNetwork` or a subclass such as ``fast_paths.FastRoadNetwork``
     """
     w, d, a = LANE_WIDTH, BOX_HALF_SIZE, ARM_LENGTH
     n, c, s = LineType.NONE, LineType.CONTINUOUS, LineType.STRIPED
@@ -201,82 +201,6 @@ class DrivableArea:
         return closest, np.linalg.norm(closest - p, axis=-1)
 
 
-class FastRoadNetwork(RoadNetwork):
-    """
-    :class:`RoadNetwork` whose closest-lane search is a branch-and-bound over lane bounding boxes.
-
-    The Euclidean distance from a position to a lane's bounding box is a lower bound of highway-env's
-    ``distance_with_heading`` to that lane (an L1 distance to the centre curve plus a non-negative heading term), so
-    lanes are evaluated with the stock scalar distance in increasing bound order until the bound exceeds the best
-    distance found: the result (ties included) is exactly the stock one. Lanes must not be added after the first query.
-    """
-
-    BOX_PADDING = 1e-3  # [m] covers the sampling of circular lanes' bounding boxes
-
-    def __init__(self) -> None:
-        super().__init__()
-        self._lanes: list | None = None
-
-    def _build(self) -> None:
-        indexes, lanes = zip(*self.lanes_dict().items(), strict=True)
-        if not all(isinstance(lane, StraightLane | CircularLane) for lane in lanes):
-            raise TypeError("FastRoadNetwork supports straight and circular lanes only")
-        boxes = []
-        for lane in lanes:
-            s = np.linspace(0.0, lane.length, 2 if isinstance(lane, StraightLane) else 400)
-            points = np.array([lane.position(si, 0.0) for si in s])
-            boxes.append((points.min(axis=0) - self.BOX_PADDING, points.max(axis=0) + self.BOX_PADDING))
-        self._indexes = list(indexes)
-        self._lanes = list(lanes)
-        self._box_min = np.array([box[0] for box in boxes])
-        self._box_max = np.array([box[1] for box in boxes])
-        self._rows = {index: row for row, index in enumerate(indexes)}
-
-    def get_closest_lane_index(self, position: np.ndarray, heading: float | None = None) -> LaneIndex:
-        """Index of the lane closest to ``position`` (weighting the heading error), identical to the stock search."""
-        if self._lanes is None:
-            self._build()
-        outside = np.maximum(np.maximum(self._box_min - position, position - self._box_max), 0.0)
-        bounds = np.sqrt(np.sum(outside * outside, axis=1))
-        best, best_row = np.inf, -1
-        for row in np.argsort(bounds, kind="stable"):
-            if bounds[row] - 1e-9 > best:
-                break
-            distance = self._lanes[row].distance_with_heading(position, heading)
-            if distance < best or (distance == best and row < best_row):
-                best, best_row = distance, row
-        return self._indexes[best_row]
-
-    def on_lane_candidates(self, lane_index: LaneIndex, positions: np.ndarray, margin: float) -> np.ndarray:
-        """
-        Rows of ``positions`` that may be on the lane (``AbstractLane.on_lane`` with ``margin``), a vectorised superset.
-
-        :param lane_index: the lane
-        :param positions: world positions, shape (K, 2)
-        :param margin: lateral margin of the on-lane test (m)
-        """
-        if self._lanes is None:
-            self._build()
-        lane = self._lanes[self._rows[lane_index]]
-        if isinstance(lane, StraightLane):
-            delta = positions - lane.start
-            s = delta @ lane.direction
-            lateral = delta @ lane.direction_lateral
-        else:
-            delta = positions - lane.center
-            phi = np.arctan2(delta[:, 1], delta[:, 0])
-            phi = lane.start_phase + (phi - lane.start_phase + np.pi) % (2 * np.pi) - np.pi
-            s = lane.direction * (phi - lane.start_phase) * lane.radius
-            lateral = lane.direction * (lane.radius - np.linalg.norm(delta, axis=1))
-        slack = 1e-6
-        keep = (
-            (np.abs(lateral) <= lane.width_at(0.0) / 2 + margin + slack)
-            & (s >= -lane.VEHICLE_LENGTH - slack)
-            & (s < lane.length + lane.VEHICLE_LENGTH + slack)
-        )
-        return np.flatnonzero(keep)
-
-
 class IntersectionRoad(RegulatedRoad):
     """
     highway-env's :class:`RegulatedRoad` with a configurable prediction horizon for the right-of-way checks.
@@ -300,161 +224,10 @@ class IntersectionRoad(RegulatedRoad):
         )
 
 
-class FastIntersectionRoad(IntersectionRoad):
-    """
-    :class:`IntersectionRoad` without the wasted work of highway-env's hot paths, with bit-identical results.
+def __getattr__(name: str) -> Any:
+    """Re-export the fast paths that lived here (``FastRoadNetwork``, ``FastIntersectionRoad``) from ``fast_paths.py``."""
+    if name in ("FastRoadNetwork", "FastIntersectionRoad"):
+        from sb3_usdc.envs import fast_paths
 
-    * Right-of-way checks predict each trajectory once per check instead of once per pair, with the same functions:
-      controlled vehicles use their own ``predict_trajectory_constant_speed``; vehicles exposing
-      ``predict_constant_steering`` (the ego) use it instead of highway-env's default, which deep-copies the vehicle
-      together with the whole road. Pairs are pre-screened with a vectorised distance test, and the remaining time
-      steps go through highway-env's exact tests in the stock order.
-    * The collision loop and the front/rear vehicle search pre-screen with vectorised tests that reject only what the
-      stock tests reject, then run the stock tests on the rest (needs a :class:`FastRoadNetwork`).
-    """
-
-    def __init__(self, *args, **kwargs) -> None:
-        super().__init__(*args, **kwargs)
-        self._act_positions: np.ndarray | None = None
-        self._search_cache: dict[LaneIndex, list[tuple[LaneIndex, float]]] = {}
-
-    def act(self) -> None:
-        """Decide the actions of each vehicle; positions are frozen meanwhile, so they are gathered once."""
-        self._act_positions = np.array([o.position for o in self.vehicles + self.objects]).reshape(-1, 2)
-        try:
-            super().act()
-        finally:
-            self._act_positions = None
-
-    def step(self, dt: float) -> None:
-        """
-        Stock ``RegulatedRoad.step`` with the pairwise collision loop pre-screened by a vectorised distance test.
-
-        Pairs skipped are exactly those that highway-env's ``_is_colliding`` rejects with its own spherical
-        pre-check (without side effects); the others go through the stock ``handle_collisions`` in the stock order.
-        """
-        self.steps += 1
-        if self.steps % int(1 / dt / self.REGULATION_FREQUENCY) == 0:
-            self.enforce_road_rules()
-        for vehicle in self.vehicles:
-            vehicle.step(dt)
-        if not self.vehicles:
-            return
-        positions = np.array([v.position for v in self.vehicles])
-        reach = np.array([v.diagonal / 2 for v in self.vehicles])
-        speeds = np.array([v.speed for v in self.vehicles])
-        gaps = np.linalg.norm(positions[:, None] - positions[None, :], axis=-1)
-        close = np.triu(gaps <= reach[:, None] + reach[None, :] + (speeds * dt)[:, None] + 1e-6, k=1)
-        for i, vehicle in enumerate(self.vehicles):
-            for j in np.flatnonzero(close[i]):
-                vehicle.handle_collisions(self.vehicles[j], dt)
-            for other in self.objects:
-                vehicle.handle_collisions(other, dt)
-
-    def _search_lanes(self, lane_index: LaneIndex) -> list[tuple[LaneIndex, float]]:
-        """Lanes searched by ``Road.neighbour_vehicles`` for ``lane_index``, with offsets (cached: the network is fixed)."""
-        if lane_index not in self._search_cache:
-            lane = self.network.get_lane(lane_index)
-            searched = [(lane_index, 0.0)]
-            if self.neighbour_vehicles_connected_lanes:  # as highway-env: next and previous lane segments
-                _from, _to, _id = lane_index
-                for next_to, next_lanes in self.network.graph.get(_to, {}).items():
-                    if next_lanes:
-                        searched.append(((_to, next_to, _id if _id < len(next_lanes) else 0), lane.length))
-                for prev_from, to_dict in self.network.graph.items():
-                    if to_dict.get(_from):
-                        prev_id = _id if _id < len(to_dict[_from]) else 0
-                        searched.append(((prev_from, _from, prev_id), -to_dict[_from][prev_id].length))
-            self._search_cache[lane_index] = searched
-        return self._search_cache[lane_index]
-
-    def neighbour_vehicles(self, vehicle, lane_index: LaneIndex = None) -> tuple:
-        """
-        Stock ``Road.neighbour_vehicles`` (connected lanes included) on the vehicles that a vectorised on-lane test
-        of the searched lanes does not rule out, in the stock order.
-        """
-        if not isinstance(self.network, FastRoadNetwork):
-            return super().neighbour_vehicles(vehicle, lane_index)
-        lane_index = lane_index or vehicle.lane_index
-        if not lane_index:
-            return None, None
-        lane = self.network.get_lane(lane_index)
-        s = lane.local_coordinates(vehicle.position)[0]
-        s_front = s_rear = None
-        v_front = v_rear = None
-        objects = self.vehicles + self.objects
-        positions = self._act_positions
-        if positions is None or len(positions) != len(objects):
-            positions = np.array([o.position for o in objects]).reshape(-1, 2)
-        searched = [(self.network.get_lane(index), index, offset) for index, offset in self._search_lanes(lane_index)]
-        candidates = np.unique(
-            np.concatenate([self.network.on_lane_candidates(index, positions, margin=1) for _, index, offset in searched])
-        )
-        for k in candidates:
-            v = objects[k]
-            if v is vehicle or isinstance(v, Landmark):
-                continue
-            for search_lane, _, offset in searched:
-                s_v, lat_v = search_lane.local_coordinates(v.position)
-                if not search_lane.on_lane(v.position, s_v, lat_v, margin=1):
-                    continue
-                s_v += offset
-                if s <= s_v and (s_front is None or s_v <= s_front):
-                    s_front = s_v
-                    v_front = v
-                if s_v < s and (s_rear is None or s_v > s_rear):
-                    s_rear = s_v
-                    v_rear = v
-                break
-        return v_front, v_rear
-
-    def enforce_road_rules(self) -> None:
-        """Find conflicts and resolve them by assigning yielding vehicles and stopping them (as the stock method)."""
-        for v in self.vehicles:
-            if getattr(v, "is_yielding", False):
-                if v.yield_timer >= self.YIELD_DURATION * self.REGULATION_FREQUENCY:
-                    v.target_speed = v.lane.speed_limit
-                    delattr(v, "color")
-                    v.is_yielding = False
-                else:
-                    v.yield_timer += 1
-
-        if len(self.vehicles) < 2:
-            return
-        times = np.arange(self.PREDICTION_STEP, self.yield_horizon + self.PREDICTION_STEP, self.PREDICTION_STEP)
-        positions, headings = zip(*(self._predict(v, times) for v in self.vehicles), strict=True)
-        positions = np.array([np.array(p) for p in positions])  # (n, T, 2)
-        lengths = np.array([v.LENGTH for v in self.vehicles])
-        gaps = np.linalg.norm(positions[:, None] - positions[None, :], axis=-1)  # (n, n, T)
-        close = gaps <= lengths[:, None, None] + 1e-9
-        for i, j in zip(*np.nonzero(np.triu(close.any(axis=-1), k=1)), strict=True):
-            v1, v2 = self.vehicles[i], self.vehicles[j]
-            if self._conflict(v1, v2, positions[i], headings[i], positions[j], headings[j], np.flatnonzero(close[i, j])):
-                yielding_vehicle = self.respect_priorities(v1, v2)
-                if (
-                    yielding_vehicle is not None
-                    and isinstance(yielding_vehicle, ControlledVehicle)
-                    and not isinstance(yielding_vehicle, MDPVehicle)
-                ):
-                    yielding_vehicle.color = self.YIELDING_COLOR
-                    yielding_vehicle.target_speed = 0
-                    yielding_vehicle.is_yielding = True
-                    yielding_vehicle.yield_timer = 0
-
-    @staticmethod
-    def _predict(vehicle, times: np.ndarray) -> tuple[list[np.ndarray], list[float]]:
-        predict = getattr(vehicle, "predict_constant_steering", None) or vehicle.predict_trajectory_constant_speed
-        return predict(times)
-
-    @staticmethod
-    def _conflict(v1, v2, positions_1, headings_1, positions_2, headings_2, steps: np.ndarray) -> bool:
-        """The stock per-time-step test of ``is_conflict_possible``, on the pre-screened time steps only."""
-        for k in steps:
-            if np.linalg.norm(positions_2[k] - positions_1[k]) > v1.LENGTH:
-                continue
-            if utils.rotated_rectangles_intersect(
-                (positions_1[k], 1.5 * v1.LENGTH, 0.9 * v1.WIDTH, headings_1[k]),
-                (positions_2[k], 1.5 * v2.LENGTH, 0.9 * v2.WIDTH, headings_2[k]),
-            ):
-                return True
-        return False
+        return getattr(fast_paths, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

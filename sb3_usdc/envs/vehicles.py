@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import copy
+from typing import Any
 
 import numpy as np
-from highway_env import utils
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.dynamics import BicycleVehicle
 from highway_env.vehicle.kinematics import Vehicle
@@ -27,66 +27,6 @@ class IntersectionIDMVehicle(IDMVehicle):
 def _clip(value: float, low: float, high: float) -> float:
     """``np.clip`` for one scalar (same value, without numpy's call overhead)."""
     return min(max(value, low), high)
-
-
-class FastIntersectionIDMVehicle(IntersectionIDMVehicle):
-    """
-    :class:`IntersectionIDMVehicle` with highway-env's ``act``, ``steering_control`` and ``acceleration`` unchanged
-    except that scalar ``np.clip`` calls (about a sixth of the simulation time) are plain ``min``/``max``: the same
-    values, so trajectories are bit-identical (checked by the fast-versus-plain test). Used by the fast paths.
-    """
-
-    def act(self, action: dict | str | None = None) -> None:
-        """IDM longitudinal and MOBIL lateral decisions (``IDMVehicle.act``)."""
-        if self.crashed:
-            return
-        action = {}
-        self.follow_road()
-        if self.enable_lane_change:
-            self.change_lane_policy()
-        action["steering"] = _clip(
-            self.steering_control(self.target_lane_index), -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE
-        )
-        front_vehicle, rear_vehicle = self.road.neighbour_vehicles(self, self.lane_index)
-        action["acceleration"] = self.acceleration(ego_vehicle=self, front_vehicle=front_vehicle, rear_vehicle=rear_vehicle)
-        if self.lane_index != self.target_lane_index:
-            front_vehicle, rear_vehicle = self.road.neighbour_vehicles(self, self.target_lane_index)
-            target_idm_acceleration = self.acceleration(
-                ego_vehicle=self, front_vehicle=front_vehicle, rear_vehicle=rear_vehicle
-            )
-            action["acceleration"] = min(action["acceleration"], target_idm_acceleration)
-        action["acceleration"] = _clip(action["acceleration"], -self.ACC_MAX, self.ACC_MAX)
-        Vehicle.act(self, action)
-
-    def steering_control(self, target_lane_index: tuple[str, str, int]) -> float:
-        """Lateral position and heading cascade of ``ControlledVehicle.steering_control``."""
-        target_lane = self.road.network.get_lane(target_lane_index)
-        lane_coords = target_lane.local_coordinates(self.position)
-        lane_next_coords = lane_coords[0] + self.speed * self.TAU_PURSUIT
-        lane_future_heading = target_lane.heading_at(lane_next_coords)
-        lateral_speed_command = -self.KP_LATERAL * lane_coords[1]
-        heading_command = np.arcsin(_clip(lateral_speed_command / utils.not_zero(self.speed), -1, 1))
-        heading_ref = lane_future_heading + _clip(heading_command, -np.pi / 4, np.pi / 4)
-        heading_rate_command = self.KP_HEADING * utils.wrap_to_pi(heading_ref - self.heading)
-        slip_angle = np.arcsin(_clip(self.LENGTH / 2 / utils.not_zero(self.speed) * heading_rate_command, -1, 1))
-        steering_angle = np.arctan(2 * np.tan(slip_angle))
-        return float(_clip(steering_angle, -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
-
-    def acceleration(self, ego_vehicle: Vehicle, front_vehicle: Vehicle = None, rear_vehicle: Vehicle = None) -> float:
-        """Intelligent Driver Model (``IDMVehicle.acceleration``)."""
-        if not ego_vehicle or not isinstance(ego_vehicle, Vehicle):
-            return 0
-        ego_target_speed = getattr(ego_vehicle, "target_speed", 0)
-        if ego_vehicle.lane and ego_vehicle.lane.speed_limit is not None:
-            ego_target_speed = _clip(ego_target_speed, 0, ego_vehicle.lane.speed_limit)
-        acceleration = self.COMFORT_ACC_MAX * (
-            1 - np.power(max(ego_vehicle.speed, 0) / abs(utils.not_zero(ego_target_speed)), self.DELTA)
-        )
-        if front_vehicle:
-            d = ego_vehicle.lane_distance_to(front_vehicle)
-            gap_ratio = self.desired_gap(ego_vehicle, front_vehicle) / utils.not_zero(d)
-            acceleration -= self.COMFORT_ACC_MAX * np.power(gap_ratio, 2)
-        return acceleration
 
 
 class KinematicBicycleVehicle(Vehicle):
@@ -204,3 +144,12 @@ class DynamicBicycleVehicle(BicycleVehicle):
         """Velocity of the centre over ground, from the longitudinal and lateral body speeds (m/s)."""
         normal = np.array([-self.direction[1], self.direction[0]])
         return self.speed * self.direction + self.lateral_speed * normal
+
+
+def __getattr__(name: str) -> Any:
+    """Re-export ``FastIntersectionIDMVehicle``, which lived here, from ``fast_paths.py``."""
+    if name == "FastIntersectionIDMVehicle":
+        from sb3_usdc.envs.fast_paths import FastIntersectionIDMVehicle
+
+        return FastIntersectionIDMVehicle
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
