@@ -7,12 +7,13 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
+from highway_env.envs.common.abstract import AbstractEnv
 from highway_env.road.road import RoadNetwork
 from highway_env.vehicle.kinematics import Vehicle
 from stable_baselines3.common.env_checker import check_env
 
 from sb3_usdc.envs import ENV_ID, ObservationLayout, UnsignalizedIntersectionEnv, fast_paths, register_envs
-from sb3_usdc.envs.intersection import CIRCLE_RADIUS
+from sb3_usdc.envs.intersection import CIRCLE_RADIUS, IntersectionAction, IntersectionObservation
 from sb3_usdc.envs.road import DrivableArea, FastRoadNetwork, IntersectionRoad, make_network, route_for
 from sb3_usdc.envs.vehicles import IntersectionIDMVehicle
 from sb3_usdc.safety.scene import Scene
@@ -64,6 +65,32 @@ def test_check_env():
     check_env(gym.make(ENV_ID), warn=True)
 
 
+def test_highway_env_contract():
+    # AbstractEnv's reset and step run unchanged, on the env's observation and action types and reward/end hooks
+    assert UnsignalizedIntersectionEnv.reset is AbstractEnv.reset and UnsignalizedIntersectionEnv.step is AbstractEnv.step
+    env = make_env()
+    obs, info = env.reset(seed=9)
+    assert isinstance(env.observation_type, IntersectionObservation) and isinstance(env.action_type, IntersectionAction)
+    assert env.observation_type.space() == env.observation_space and env.action_type.space() == env.action_space
+    assert isinstance(env.vehicle, env.action_type.vehicle_class)
+    np.testing.assert_array_equal(env.observation_type.observe(), obs)
+    assert info["rewards"] == {} and not env._is_terminated() and not env._is_truncated()
+    action = np.array([0.3, -0.1])
+    obs, reward, terminated, truncated, info = env.step(action)
+    assert reward == env._reward(action) == sum(env._rewards(action).values())
+    assert info == env._info(obs, action)
+    assert (terminated, truncated) == (env._is_terminated(), env._is_truncated())
+
+
+def test_action_space_seed_leaves_episodes_unchanged():
+    # highway-env's reset samples the action space for its info; that draws on the space's own generator only
+    envs = [make_env(), make_env()]
+    envs[1].action_space.seed(123)
+    firsts = [rollout(env, seed=2, steps=15) for env in envs]
+    np.testing.assert_array_equal(np.array(firsts[0][0]), np.array(firsts[1][0]))
+    assert firsts[0][1] == firsts[1][1]
+
+
 def test_bad_config_raises():
     with pytest.raises(ValueError, match="'left', 'straight', 'right', 'random'"):
         make_env(task="u-turn")
@@ -72,15 +99,6 @@ def test_bad_config_raises():
     env = make_env()
     with pytest.raises(ValueError, match="unknown task"):
         env.reset(options={"config": {"task": "backwards"}})
-
-
-def test_seeding_reproduces_episodes():
-    first = rollout(make_env(), seed=3, steps=30)
-    second = rollout(make_env(), seed=3, steps=30)
-    np.testing.assert_array_equal(np.array(first[0]), np.array(second[0]))
-    assert first[1] == second[1]
-    other = make_env().reset(seed=4)[0]
-    assert not np.array_equal(other, first[0][0])
 
 
 @pytest.mark.parametrize("policy_frequency, connected_lanes", [(5, False), (10, False), (5, True)])

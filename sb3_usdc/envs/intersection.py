@@ -11,6 +11,8 @@ import pandas as pd
 from gymnasium import spaces
 from highway_env import utils
 from highway_env.envs.common.abstract import AbstractEnv
+from highway_env.envs.common.action import Action, ActionType
+from highway_env.envs.common.observation import ObservationType
 from highway_env.road.road import RoadNetwork
 from highway_env.vehicle.graphics import VehicleGraphics
 from highway_env.vehicle.kinematics import Vehicle
@@ -104,16 +106,138 @@ class ReferenceLine:
         return np.stack([np.interp(arc, self.arc, self.points[:, 0]), np.interp(arc, self.arc, self.points[:, 1])], axis=1)
 
 
+class IntersectionObservation(ObservationType):
+    """
+    The flat normalised observation of paper section IV-B-1 (``docs/environment.md``, "Observation").
+
+    Ego features, the closest surrounding vehicles, waypoints of the reference line, the task one-hot and the
+    previous action, in the observation frame F (x along the ego's approach direction), clipped to
+    ``[-OBS_BOUND, OBS_BOUND]``; blocks as in ``layout``.
+
+    :param env: the intersection environment, whose measurements of the current state it reads
+    :param layout: sizes of the vehicle and waypoint blocks
+    """
+
+    def __init__(self, env: UnsignalizedIntersectionEnv, layout: ObservationLayout) -> None:
+        super().__init__(env)
+        self.layout = layout
+
+    def space(self) -> spaces.Box:
+        """Box of ``layout.size`` features in ``[-OBS_BOUND, OBS_BOUND]``, float32."""
+        return spaces.Box(-OBS_BOUND, OBS_BOUND, shape=(self.layout.size,), dtype=np.float32)
+
+    def _to_frame(self, vectors: np.ndarray) -> np.ndarray:
+        """Rotate world vectors (..., 2) into the observation frame F (x along the ego's approach direction)."""
+        return vectors @ self.env.frame_rotation.T
+
+    def _observed_vehicles(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Relative positions, relative velocities (world frame) and headings of the observed vehicles, closest first."""
+        env = self.env
+        ego = env.vehicle
+        others = env._measurements["others"]
+        n = env.config["n_vehicles"]
+        if not others:
+            return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
+        if env.use_fast_paths:
+            positions = np.array([v.position for v in others])
+            distances = np.linalg.norm(positions - ego.position, axis=1)
+            order = [i for i in np.argsort(distances, kind="stable") if distances[i] < env.config["perception_distance"]][:n]
+            chosen = [others[i] for i in order]
+            if not chosen:
+                return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
+            velocities = np.array([v.velocity for v in chosen])
+            return positions[order] - ego.position, velocities - ego.velocity, np.array([v.heading for v in chosen])
+        # Plain path: highway-env's observation route (per-vehicle dictionaries through pandas)
+        close = [v for v in others if np.linalg.norm(v.position - ego.position) < env.config["perception_distance"]]
+        close = sorted(close, key=lambda v: np.linalg.norm(v.position - ego.position))[:n]
+        if not close:
+            return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
+        df = pd.DataFrame.from_records([v.to_dict(ego) for v in close])[["x", "y", "vx", "vy", "heading"]]
+        values = df.values
+        return values[:, 0:2], values[:, 2:4], values[:, 4]
+
+    def observe(self) -> np.ndarray:
+        """The observation of the current state (the environment's measurements of it)."""
+        env = self.env
+        ego = env.vehicle
+        m = env._measurements
+        layout = self.layout
+        yaw_rate = ego.yaw_rate
+        ego_features = np.array(
+            [
+                1.0,
+                *(self._to_frame(ego.position) / POSITION_SCALE),
+                ego.speed / SPEED_SCALE,  # longitudinal velocity v_x of the centre (body frame)
+                ego.lateral_speed / SPEED_SCALE,  # lateral velocity v_y of the centre (body frame)
+                utils.wrap_to_pi(ego.heading - env.frame_heading) / np.pi,
+                yaw_rate / YAW_RATE_SCALE,
+                min(m["d_veh"], D_VEH_SCALE) / D_VEH_SCALE,
+                min(m["d_road"], D_ROAD_SCALE) / D_ROAD_SCALE,
+                m["remaining"] / env._initial_remaining,
+            ]
+        )
+        vehicles = np.zeros((layout.n_vehicles, 6))
+        rel_positions, rel_velocities, headings = self._observed_vehicles()
+        k = len(headings)
+        vehicles[:k, 0] = 1.0
+        vehicles[:k, 1:3] = self._to_frame(rel_positions) / RELATIVE_SCALE
+        vehicles[:k, 3:5] = self._to_frame(rel_velocities) / SPEED_SCALE
+        vehicles[:k, 5] = utils.wrap_to_pi(headings - env.frame_heading) / np.pi
+        line = m["line"]
+        waypoints = line.points_at(m["arc"] + env.config["waypoint_spacing"] * np.arange(1, layout.n_waypoints + 1))
+        waypoints = self._to_frame(waypoints - ego.position) / RELATIVE_SCALE
+        task = np.array([float(env.task == turn) for turn in TURNS])
+        obs = np.concatenate([ego_features, vehicles.ravel(), waypoints.ravel(), task, env.previous_action])
+        return np.clip(obs, -OBS_BOUND, OBS_BOUND).astype(np.float32)
+
+
+class IntersectionAction(ActionType):
+    """
+    Normalised continuous action ``[a_lon, delta_f]`` in ``[-1, 1]^2`` of the ego.
+
+    Clipped to the box, then mapped linearly to the physical ranges ``acceleration_range`` (m/s^2) and
+    ``steering_range`` (rad) of the environment (its ``action_low`` and ``action_high``).
+
+    :param env: the intersection environment
+    """
+
+    def __init__(self, env: UnsignalizedIntersectionEnv, **kwargs) -> None:
+        super().__init__(env, **kwargs)
+        self.last_action = np.zeros(2)
+        """The latest applied (clipped) normalised action."""
+
+    def space(self) -> spaces.Box:
+        """``[-1, 1]^2``, float32."""
+        return spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+
+    @property
+    def vehicle_class(self) -> type[Vehicle]:
+        """Ego class of the configured ``ego_dynamics``."""
+        return EGO_DYNAMICS[self.env.config["ego_dynamics"]]
+
+    def act(self, action: Action) -> None:
+        """
+        Clip, map to physical units and apply the action to the controlled vehicle.
+
+        :param action: normalised ``[a_lon, delta_f]``
+        """
+        self.last_action = np.clip(np.asarray(action, dtype=np.float64).reshape(2), -1.0, 1.0)
+        low, high = self.env.action_low, self.env.action_high
+        physical = low + 0.5 * (self.last_action + 1.0) * (high - low)
+        self.controlled_vehicle.act({"acceleration": float(physical[0]), "steering": float(physical[1])})
+
+
 class UnsignalizedIntersectionEnv(AbstractEnv):
     """
     Bidirectional four-lane unsignalized intersection with an E23 kinematic-bicycle ego (paper section IV).
 
     Configure through ``gym.make("sb3_usdc/Intersection-v0", config={...})``; see :meth:`default_config` and
-    ``docs/environment.md``. The observation layout is :attr:`observation_layout`; :meth:`scene` gives the safety
-    filter's view of the current step.
+    ``docs/environment.md``. A highway-env environment by contract: :class:`AbstractEnv`'s ``reset`` and ``step`` run
+    unchanged, with the observation of :class:`IntersectionObservation` (layout :attr:`observation_layout`), the action
+    of :class:`IntersectionAction`, and ``_reward``, ``_rewards``, ``_is_terminated``, ``_is_truncated`` and ``_info``
+    below. ``reset(seed=s)`` reproduces an episode exactly. :meth:`scene` gives the safety filter's view of the current
+    step.
     """
-
-    observation_layout: ObservationLayout
 
     @classmethod
     def default_config(cls) -> dict:
@@ -159,15 +283,36 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
         return config
 
     def define_spaces(self) -> None:
-        """Flat normalised observation (layout.py) and the normalised action ``[a_lon, delta_f]`` in ``[-1, 1]^2``."""
+        """
+        Create the observation and action types and their spaces.
+
+        They are kept across resets (so are the seeds given to the spaces); the observation is rebuilt only when its
+        layout (``n_vehicles``, ``n_waypoints``) changes.
+        """
         layout = ObservationLayout(self.config["n_vehicles"], self.config["n_waypoints"])
-        if getattr(self, "observation_layout", None) != layout:  # keep the spaces (and their seeds) across resets
-            self.observation_layout = layout
-            self.observation_space = spaces.Box(-OBS_BOUND, OBS_BOUND, shape=(layout.size,), dtype=np.float32)
-        if self.action_space is None:
-            self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+        if self.observation_type is None or self.observation_type.layout != layout:
+            self.observation_type = IntersectionObservation(self, layout)
+            self.observation_space = self.observation_type.space()
+        if self.action_type is None:
+            self.action_type = IntersectionAction(self)
+            self.action_space = self.action_type.space()
+
+    @property
+    def observation_layout(self) -> ObservationLayout:
+        """Blocks of the flat observation."""
+        return self.observation_type.layout
 
     # ------------------------------------------------------------------ configuration
+
+    def configure(self, config: dict | None) -> None:
+        """
+        Update the configuration and check it: at construction, at ``reset(options={"config": ...})`` and when called.
+
+        :param config: keys of :meth:`default_config` (highway-env's own included) and their new values
+        :raises ValueError: on an invalid value
+        """
+        super().configure(config)
+        self._check_config()
 
     def _check_config(self) -> None:
         config = self.config
@@ -223,30 +368,6 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
         return bool(self.config["fast_paths"]) and fast_paths_available()
 
     # ------------------------------------------------------------------ reset
-
-    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
-        """
-        Build a new episode; ``reset(seed=s)`` reproduces it exactly.
-
-        :param seed: seed of the environment's random generator
-        :param options: ``{"config": {...}}`` updates the configuration before the reset
-        """
-        super(AbstractEnv, self).reset(seed=seed, options=options)
-        if options and "config" in options:
-            self.configure(options["config"])
-        self._check_config()
-        self.update_metadata()
-        self.define_spaces()
-        self.time = self.steps = 0
-        self._step_count = 0
-        self._max_steps = round(self.config["duration"] * self.config["policy_frequency"])
-        self.done = False
-        self._reset()
-        obs = self._observe()
-        info = self._info(crashed=False, offroad=False, arrived=False, frozen=False, rewards=None)
-        if self.render_mode == "human":
-            self.render()
-        return obs, info
 
     def _reset(self) -> None:
         fast = self.use_fast_paths
@@ -351,57 +472,58 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
 
     # ------------------------------------------------------------------ step
 
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+    def _simulate(self, action: Action | None = None) -> None:
         """
-        Apply the normalised action ``[a_lon, delta_f]`` for one control step (``simulation / policy`` frames).
+        One control step: highway-env's ``simulation / policy`` frames (the action applied by :class:`IntersectionAction`
+        on the first), then vehicles leave and enter, and the new state is measured for observation and reward.
 
-        :param action: normalised action in ``[-1, 1]^2`` (clipped), mapped linearly to the physical ranges
+        :param action: normalised action ``[a_lon, delta_f]``
         """
-        if self.road is None or self.vehicle is None:
-            raise RuntimeError("call reset() before step()")
-        action = np.clip(np.asarray(action, dtype=np.float64).reshape(2), -1.0, 1.0)
-        physical = self.action_low + 0.5 * (action + 1.0) * (self.action_high - self.action_low)
-        self.vehicle.act({"acceleration": float(physical[0]), "steering": float(physical[1])})
-        frames = self.config["simulation_frequency"] // self.config["policy_frequency"]
-        for frame in range(frames):
-            self.road.act()
-            self.road.step(1.0 / self.config["simulation_frequency"])
-            self.steps += 1
-            if frame < frames - 1:
-                self._automatic_rendering()
-        self.enable_auto_render = False
-        self._step_count += 1
-        self.time = self._step_count / self.config["policy_frequency"]
-
+        previous = self.previous_action
+        super()._simulate(action)
+        self.previous_action = self.action_type.last_action
+        self._action_change = self.previous_action - previous
         self._clear_vehicles()
         spawn_probability = 1.0 - (1.0 - self.config["spawn_probability"]) ** (5.0 / self.config["policy_frequency"])
         if self.np_random.uniform() < spawn_probability:
             self._spawn_vehicle((0.0, 10.0))
-
         self._measurements = self._measure()
-        offroad = not self._measurements["on_road"]
-        crashed = bool(self.vehicle.crashed or offroad)
-        arrived = bool(not crashed and self._measurements["arrived"])
-        terminated = crashed or arrived
-        truncated = bool(not terminated and self._step_count >= self._max_steps)
-        rewards = self._rewards_terms(action, crashed, arrived)
-        self.previous_action = action
-        obs = self._observe()
-        info = self._info(crashed=crashed, offroad=offroad, arrived=arrived, frozen=truncated, rewards=rewards)
-        if self.render_mode == "human":
-            self.render()
-        return obs, float(sum(rewards.values())), terminated, truncated, info
 
-    def _info(self, crashed: bool, offroad: bool, arrived: bool, frozen: bool, rewards: dict | None) -> dict:
+    def _is_crashed(self) -> bool:
+        """Collision with a vehicle, or the ego rectangle off the drivable area."""
+        return bool(self.vehicle.crashed or not self._measurements["on_road"])
+
+    def _has_arrived(self) -> bool:
+        """The ego reached the arrival zone of its exit arm without crashing."""
+        return bool(not self._is_crashed() and self._measurements["arrived"])
+
+    def _is_terminated(self) -> bool:
+        """The episode ends on a crash (collision or off the road) or on arrival."""
+        return self._is_crashed() or self._has_arrived()
+
+    def _is_truncated(self) -> bool:
+        """The ego is frozen: ``duration`` s of control steps without termination (counted in frames, exactly)."""
+        frames_per_step = self.config["simulation_frequency"] // self.config["policy_frequency"]
+        max_steps = round(self.config["duration"] * self.config["policy_frequency"])
+        return not self._is_terminated() and self.steps >= max_steps * frames_per_step
+
+    def _info(self, obs: np.ndarray, action: Action | None = None) -> dict:
+        """
+        Outcome flags, task, ego speed and the reward terms of the step (empty after ``reset``).
+
+        :param obs: the observation of the current state
+        :param action: the action of the step (highway-env's ``reset`` passes a sample, unused)
+        """
+        arrived = self._has_arrived()
         return {
-            "crashed": crashed,
-            "offroad": offroad,
+            "crashed": self._is_crashed(),
+            "offroad": not self._measurements["on_road"],
             "arrived": arrived,
-            "frozen": frozen,
+            "frozen": self._is_truncated(),
             "is_success": arrived,
             "task": self.task,
             "speed": float(self.vehicle.speed),
-            "rewards": rewards if rewards is not None else {},
+            "rewards": self._rewards(action) if self.steps else {},
         }
 
     # ------------------------------------------------------------------ geometry shared by obs, reward and scene
@@ -478,10 +600,24 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
 
     # ------------------------------------------------------------------ reward (E32-E33)
 
-    def _rewards_terms(self, action: np.ndarray, crashed: bool, arrived: bool) -> dict[str, float]:
-        """Every term of E32-E33; the reward is their sum (choices in docs/environment.md, "Paper mapping: reward")."""
+    def _reward(self, action: Action) -> float:
+        """
+        Reward E32-E33 of the step just taken: the sum of :meth:`_rewards`.
+
+        :param action: the action of the step
+        """
+        return float(sum(self._rewards(action).values()))
+
+    def _rewards(self, action: Action) -> dict[str, float]:
+        """
+        Every term of E32-E33; the reward is their sum (choices in docs/environment.md, "Paper mapping: reward").
+
+        :param action: the action of the step; the terms use it as applied (clipped), with its change since the last step
+        """
         m = self._measurements
-        delta_u = action - self.previous_action
+        action = self.previous_action  # as applied this step (the next observation's "previous action")
+        delta_u = self._action_change
+        crashed, arrived = self._is_crashed(), self._has_arrived()
         d_veh = m["d_veh"]
         if d_veh > 5.0:
             r_safe = 0.0
@@ -498,69 +634,6 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
             "destination": -float(self.config["destination_reward_weight"] * d_des**2),  # E33c, r_des (weighted)
             "safety": r_safe,  # E33d
         }
-
-    # ------------------------------------------------------------------ observation (IV-B-1)
-
-    def _to_frame(self, vectors: np.ndarray) -> np.ndarray:
-        """Rotate world vectors (..., 2) into the observation frame F (x along the ego's approach direction)."""
-        return vectors @ self.frame_rotation.T
-
-    def _observed_vehicles(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Relative positions, relative velocities (world frame) and headings of the observed vehicles, closest first."""
-        ego = self.vehicle
-        others = self._measurements["others"]
-        n = self.config["n_vehicles"]
-        if not others:
-            return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
-        if self.use_fast_paths:
-            positions = np.array([v.position for v in others])
-            distances = np.linalg.norm(positions - ego.position, axis=1)
-            order = [i for i in np.argsort(distances, kind="stable") if distances[i] < self.config["perception_distance"]][:n]
-            chosen = [others[i] for i in order]
-            if not chosen:
-                return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
-            velocities = np.array([v.velocity for v in chosen])
-            return positions[order] - ego.position, velocities - ego.velocity, np.array([v.heading for v in chosen])
-        # Plain path: highway-env's observation route (per-vehicle dictionaries through pandas)
-        close = [v for v in others if np.linalg.norm(v.position - ego.position) < self.config["perception_distance"]]
-        close = sorted(close, key=lambda v: np.linalg.norm(v.position - ego.position))[:n]
-        if not close:
-            return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
-        df = pd.DataFrame.from_records([v.to_dict(ego) for v in close])[["x", "y", "vx", "vy", "heading"]]
-        values = df.values
-        return values[:, 0:2], values[:, 2:4], values[:, 4]
-
-    def _observe(self) -> np.ndarray:
-        ego = self.vehicle
-        m = self._measurements
-        layout = self.observation_layout
-        yaw_rate = ego.yaw_rate
-        ego_features = np.array(
-            [
-                1.0,
-                *(self._to_frame(ego.position) / POSITION_SCALE),
-                ego.speed / SPEED_SCALE,  # longitudinal velocity v_x of the centre (body frame)
-                ego.lateral_speed / SPEED_SCALE,  # lateral velocity v_y of the centre (body frame)
-                utils.wrap_to_pi(ego.heading - self.frame_heading) / np.pi,
-                yaw_rate / YAW_RATE_SCALE,
-                min(m["d_veh"], D_VEH_SCALE) / D_VEH_SCALE,
-                min(m["d_road"], D_ROAD_SCALE) / D_ROAD_SCALE,
-                m["remaining"] / self._initial_remaining,
-            ]
-        )
-        vehicles = np.zeros((layout.n_vehicles, 6))
-        rel_positions, rel_velocities, headings = self._observed_vehicles()
-        k = len(headings)
-        vehicles[:k, 0] = 1.0
-        vehicles[:k, 1:3] = self._to_frame(rel_positions) / RELATIVE_SCALE
-        vehicles[:k, 3:5] = self._to_frame(rel_velocities) / SPEED_SCALE
-        vehicles[:k, 5] = utils.wrap_to_pi(headings - self.frame_heading) / np.pi
-        line = m["line"]
-        waypoints = line.points_at(m["arc"] + self.config["waypoint_spacing"] * np.arange(1, layout.n_waypoints + 1))
-        waypoints = self._to_frame(waypoints - ego.position) / RELATIVE_SCALE
-        task = np.array([float(self.task == turn) for turn in TURNS])
-        obs = np.concatenate([ego_features, vehicles.ravel(), waypoints.ravel(), task, self.previous_action])
-        return np.clip(obs, -OBS_BOUND, OBS_BOUND).astype(np.float32)
 
     # ------------------------------------------------------------------ safety-filter view
 
