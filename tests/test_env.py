@@ -101,6 +101,32 @@ def test_bad_config_raises():
         env.reset(options={"config": {"task": "backwards"}})
 
 
+def test_unknown_config_key_raises():
+    typo = r"unknown configuration key.*'initial_vehicles_count' \(did you mean 'initial_vehicle_count'\?\)"
+    with pytest.raises(ValueError, match=typo):
+        make_env(initial_vehicles_count=3)
+    env = make_env()
+    with pytest.raises(ValueError, match=typo):
+        env.reset(options={"config": {"initial_vehicles_count": 3}})
+    with pytest.raises(ValueError, match=r"'spawn_probabilty' \(did you mean 'spawn_probability'\?\)"):
+        env.configure({"task": "left", "spawn_probabilty": 0.5})
+    assert env.config["task"] == "random" and "spawn_probabilty" not in env.config  # left unchanged
+    with pytest.raises(ValueError, match=r"'observation' \(highway-env's observation and action factories"):
+        env.configure({"observation": {"type": "Kinematics"}})
+    # highway-env's own keys are configuration keys too
+    env.configure({"scaling": 4.0, "show_trajectories": False, "real_time_rendering": False, "offscreen_rendering": True})
+    assert env.reset(seed=0)[0].shape == env.observation_space.shape
+
+
+def test_seeding_reproduces_episodes():
+    first = rollout(make_env(), seed=3, steps=30)
+    second = rollout(make_env(), seed=3, steps=30)
+    np.testing.assert_array_equal(np.array(first[0]), np.array(second[0]))
+    assert first[1] == second[1]
+    other = make_env().reset(seed=4)[0]
+    assert not np.array_equal(other, first[0][0])
+
+
 @pytest.mark.parametrize("policy_frequency, connected_lanes", [(5, False), (10, False), (5, True)])
 def test_fast_paths_match_plain_paths(policy_frequency, connected_lanes):
     config = {"policy_frequency": policy_frequency, "neighbour_vehicles_connected_lanes": connected_lanes}
@@ -121,6 +147,17 @@ def test_closest_lane_matches_stock():
     lane = stock.get_lane(("o0", "ir0", 1))
     end = lane.position(lane.length, 0)
     assert fast.get_closest_lane_index(end, lane.heading_at(0)) == stock.get_closest_lane_index(end, lane.heading_at(0))
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_action_raises(bad):
+    env = make_env()
+    env.reset(seed=0)
+    position, speed = env.vehicle.position.copy(), env.vehicle.speed
+    with pytest.raises(ValueError, match="must be finite"):
+        env.step(np.array([0.2, bad]))
+    np.testing.assert_array_equal(env.vehicle.position, position)
+    assert env.vehicle.speed == speed and np.isfinite(env.step(np.array([0.2, 0.0]))[0]).all()
 
 
 def test_fast_paths_module_and_reexports():

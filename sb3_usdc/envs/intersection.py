@@ -6,6 +6,8 @@ normalisation), reward (with every choice the paper leaves open), timing, episod
 
 from __future__ import annotations
 
+import difflib
+
 import numpy as np
 import pandas as pd
 from gymnasium import spaces
@@ -220,8 +222,12 @@ class IntersectionAction(ActionType):
         Clip, map to physical units and apply the action to the controlled vehicle.
 
         :param action: normalised ``[a_lon, delta_f]``
+        :raises ValueError: on a NaN or infinite component
         """
-        self.last_action = np.clip(np.asarray(action, dtype=np.float64).reshape(2), -1.0, 1.0)
+        action = np.asarray(action, dtype=np.float64).reshape(2)
+        if not np.all(np.isfinite(action)):
+            raise ValueError(f"invalid action {action!r}: [a_lon, delta_f] must be finite (got NaN or infinity)")
+        self.last_action = np.clip(action, -1.0, 1.0)
         low, high = self.env.action_low, self.env.action_high
         physical = low + 0.5 * (self.last_action + 1.0) * (high - low)
         self.controlled_vehicle.act({"acceleration": float(physical[0]), "steering": float(physical[1])})
@@ -309,10 +315,32 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
         Update the configuration and check it: at construction, at ``reset(options={"config": ...})`` and when called.
 
         :param config: keys of :meth:`default_config` (highway-env's own included) and their new values
-        :raises ValueError: on an invalid value
+        :raises ValueError: on a key that is not a configuration key (naming the closest valid one), leaving the
+            configuration unchanged, or on an invalid value
         """
+        if config:
+            self._check_keys(config)
         super().configure(config)
         self._check_config()
+
+    def _check_keys(self, config: dict) -> None:
+        """Raise a ``ValueError`` naming every key of ``config`` missing from :meth:`default_config`, with a hint each."""
+        valid = type(self).default_config()
+        unknown = [key for key in config if key not in valid]
+        if not unknown:
+            return
+        fixed = AbstractEnv.default_config().keys() - valid.keys()  # highway-env keys this environment does not use
+        hints = []
+        for key in unknown:
+            if key in fixed:
+                hints.append(f"{key!r} (highway-env's observation and action factories are not used: the spaces are fixed)")
+            else:
+                close = difflib.get_close_matches(str(key), list(valid), n=1)
+                hints.append(f"{key!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
+        raise ValueError(
+            f"unknown configuration key(s) of {type(self).__name__}: {', '.join(hints)}; "
+            "valid keys are those of default_config() (docs/environment.md, 'Configuration keys')"
+        )
 
     def _check_config(self) -> None:
         config = self.config
