@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import gymnasium as gym
 import numpy as np
+from highway_env import utils
 
 from sb3_usdc.envs.junction import RoutePath
 from sb3_usdc.envs.road import BOX_HALF_SIZE
@@ -116,7 +117,11 @@ class LaneFollower(ScriptedDriver):
     def stop_arc(self) -> float | None:
         """Arc length of the ego's centre where it stops (m), or None."""
         path, half = self.path, self.base.vehicle.LENGTH / 2
-        places = {"line": path.box_entry - 1.0 - half, "box": 0.5 * (path.box_entry + path.box_exit), "exit": path.box_exit + 8.0}
+        places = {
+            "line": path.box_entry - 1.0 - half,
+            "box": 0.5 * (path.box_entry + path.box_exit),
+            "exit": path.box_exit + 8.0,
+        }
         return places.get(self.stop_at, self.stop_at) if isinstance(self.stop_at, str) else self.stop_at
 
     def command(self) -> tuple[float, float]:
@@ -195,7 +200,7 @@ class RuleBasedExpert(ScriptedDriver):
                 path = junction.paths[key]
                 if distances[row, 0] < ROUTE_MATCH_DISTANCE and path.box_entry <= arcs[row, 0] <= path.box_exit:
                     tangent = path.tangent_at(arcs[row])[0]
-                    if abs(np.angle(np.exp(1j * (np.arctan2(tangent[1], tangent[0]) - vehicle.heading)))) < ROUTE_MATCH_HEADING:
+                    if abs(utils.wrap_to_pi(np.arctan2(tangent[1], tangent[0]) - vehicle.heading)) < ROUTE_MATCH_HEADING:
                         keys.append(key)
         return [junction.paths[key] for key in dict.fromkeys(keys)]
 

@@ -1,17 +1,21 @@
 """Tests of the unsignalized intersection environment (sb3_usdc/envs)."""
 
 import copy
+import importlib.metadata
+import warnings
 
 import gymnasium as gym
 import numpy as np
 import pytest
+from highway_env.envs.common.abstract import AbstractEnv
 from highway_env.road.road import RoadNetwork
 from highway_env.vehicle.kinematics import Vehicle
 from stable_baselines3.common.env_checker import check_env
 
-from sb3_usdc.envs import ENV_ID, ObservationLayout, UnsignalizedIntersectionEnv, register_envs
-from sb3_usdc.envs.intersection import CIRCLE_RADIUS
-from sb3_usdc.envs.road import DrivableArea, FastRoadNetwork, make_network, route_for
+from sb3_usdc.envs.traffic import JunctionIDMVehicle
+from sb3_usdc.envs import ENV_ID, ObservationLayout, UnsignalizedIntersectionEnv, fast_paths, register_envs
+from sb3_usdc.envs.intersection import CIRCLE_RADIUS, IntersectionAction, IntersectionObservation
+from sb3_usdc.envs.road import DrivableArea, FastRoadNetwork, IntersectionRoad, make_network, route_for
 from sb3_usdc.envs.vehicles import IntersectionIDMVehicle
 from sb3_usdc.safety.scene import Scene
 
@@ -62,6 +66,32 @@ def test_check_env():
     check_env(gym.make(ENV_ID), warn=True)
 
 
+def test_highway_env_contract():
+    # AbstractEnv's reset and step run unchanged, on the env's observation and action types and reward/end hooks
+    assert UnsignalizedIntersectionEnv.reset is AbstractEnv.reset and UnsignalizedIntersectionEnv.step is AbstractEnv.step
+    env = make_env()
+    obs, info = env.reset(seed=9)
+    assert isinstance(env.observation_type, IntersectionObservation) and isinstance(env.action_type, IntersectionAction)
+    assert env.observation_type.space() == env.observation_space and env.action_type.space() == env.action_space
+    assert isinstance(env.vehicle, env.action_type.vehicle_class)
+    np.testing.assert_array_equal(env.observation_type.observe(), obs)
+    assert info["rewards"] == {} and not env._is_terminated() and not env._is_truncated()
+    action = np.array([0.3, -0.1])
+    obs, reward, terminated, truncated, info = env.step(action)
+    assert reward == env._reward(action) == sum(env._rewards(action).values())
+    assert info == env._info(obs, action)
+    assert (terminated, truncated) == (env._is_terminated(), env._is_truncated())
+
+
+def test_action_space_seed_leaves_episodes_unchanged():
+    # highway-env's reset samples the action space for its info; that draws on the space's own generator only
+    envs = [make_env(), make_env()]
+    envs[1].action_space.seed(123)
+    firsts = [rollout(env, seed=2, steps=15) for env in envs]
+    np.testing.assert_array_equal(np.array(firsts[0][0]), np.array(firsts[1][0]))
+    assert firsts[0][1] == firsts[1][1]
+
+
 def test_bad_config_raises():
     with pytest.raises(ValueError, match="'left', 'straight', 'right', 'random'"):
         make_env(task="u-turn")
@@ -70,6 +100,23 @@ def test_bad_config_raises():
     env = make_env()
     with pytest.raises(ValueError, match="unknown task"):
         env.reset(options={"config": {"task": "backwards"}})
+
+
+def test_unknown_config_key_raises():
+    typo = r"unknown configuration key.*'initial_vehicles_count' \(did you mean 'initial_vehicle_count'\?\)"
+    with pytest.raises(ValueError, match=typo):
+        make_env(initial_vehicles_count=3)
+    env = make_env()
+    with pytest.raises(ValueError, match=typo):
+        env.reset(options={"config": {"initial_vehicles_count": 3}})
+    with pytest.raises(ValueError, match=r"'spawn_probabilty' \(did you mean 'spawn_probability'\?\)"):
+        env.configure({"task": "left", "spawn_probabilty": 0.5})
+    assert env.config["task"] == "random" and "spawn_probabilty" not in env.config  # left unchanged
+    with pytest.raises(ValueError, match=r"'observation' \(highway-env's observation and action factories"):
+        env.configure({"observation": {"type": "Kinematics"}})
+    # highway-env's own keys are configuration keys too
+    env.configure({"scaling": 4.0, "show_trajectories": False, "real_time_rendering": False, "offscreen_rendering": True})
+    assert env.reset(seed=0)[0].shape == env.observation_space.shape
 
 
 def test_seeding_reproduces_episodes():
@@ -101,6 +148,50 @@ def test_closest_lane_matches_stock():
     lane = stock.get_lane(("o0", "ir0", 1))
     end = lane.position(lane.length, 0)
     assert fast.get_closest_lane_index(end, lane.heading_at(0)) == stock.get_closest_lane_index(end, lane.heading_at(0))
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_action_raises(bad):
+    env = make_env()
+    env.reset(seed=0)
+    position, speed = env.vehicle.position.copy(), env.vehicle.speed
+    with pytest.raises(ValueError, match="must be finite"):
+        env.step(np.array([0.2, bad]))
+    np.testing.assert_array_equal(env.vehicle.position, position)
+    assert env.vehicle.speed == speed and np.isfinite(env.step(np.array([0.2, 0.0]))[0]).all()
+
+
+def test_fast_paths_module_and_reexports():
+    from sb3_usdc.envs import road, vehicles
+
+    assert road.FastRoadNetwork is fast_paths.FastRoadNetwork and road.FastIntersectionRoad is fast_paths.FastIntersectionRoad
+    assert vehicles.FastIntersectionIDMVehicle is fast_paths.FastIntersectionIDMVehicle
+    assert importlib.metadata.version("highway-env") in fast_paths.MIRRORED_VERSIONS  # the fast paths run in this suite
+    env = make_env()
+    assert env.use_fast_paths and isinstance(env.road, fast_paths.FastIntersectionRoad)
+
+
+@pytest.fixture
+def other_highway_env_version(monkeypatch):
+    """Pretend that highway-env 1.13.0 is installed (fast_paths_available() is cached per process: cleared around)."""
+    real_version = importlib.metadata.version
+    monkeypatch.setattr(importlib.metadata, "version", lambda name: "1.13.0" if name == "highway-env" else real_version(name))
+    fast_paths.fast_paths_available.cache_clear()
+    yield
+    fast_paths.fast_paths_available.cache_clear()
+
+
+def test_fast_paths_fall_back_on_another_highway_env_version(other_highway_env_version):
+    with pytest.warns(UserWarning, match="highway-env 1.13.0 is installed: running the stock highway-env code paths"):
+        env = make_env(fast_paths=True)
+    assert not env.use_fast_paths and type(env.road) is IntersectionRoad and type(env.road.network) is RoadNetwork
+    assert all(type(v) is JunctionIDMVehicle for v in env.road.vehicles if v is not env.vehicle)  # stock IDM code
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # warned once per process
+        fallback = rollout(make_env(fast_paths=True), seed=11, steps=15)
+    plain = rollout(make_env(fast_paths=False), seed=11, steps=15)
+    np.testing.assert_array_equal(np.array(fallback[0]), np.array(plain[0]))
+    assert fallback[1] == plain[1]
 
 
 def test_ego_follows_e23():
@@ -278,7 +369,9 @@ def test_deepcopy_keeps_stepping():
 
 @pytest.mark.parametrize("fast_paths", [True, False])
 def test_surrounding_vehicles_yield_to_the_ego_by_priority(fast_paths):
-    env = make_env(task="straight", initial_vehicle_count=0, spawn_probability=0.0, fast_paths=fast_paths)
+    env = make_env(
+        task="straight", initial_vehicle_count=0, spawn_probability=0.0, fast_paths=fast_paths, traffic_model="highway-env"
+    )
     env.reset(seed=0)
     road, ego = env.road, env.vehicle
     lane = road.network.get_lane(("o0", "ir0", 0))

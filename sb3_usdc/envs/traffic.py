@@ -25,7 +25,7 @@ from highway_env.vehicle.kinematics import Vehicle
 
 from sb3_usdc.envs.junction import JunctionMap, RoutePath, travel_time
 from sb3_usdc.envs.road import SPEED_LIMIT
-from sb3_usdc.envs.vehicles import FastIntersectionIDMVehicle
+from sb3_usdc.envs.vehicles import IntersectionIDMVehicle
 
 CIRCLE_OFFSETS = np.array([-1.0, 0.0, 1.0]) * Vehicle.LENGTH / 3
 """Three equal circles covering a 5 m x 2 m vehicle, offsets from its centre along the heading (m)."""
@@ -260,7 +260,7 @@ class JunctionTraffic:
         self._leaders, self._yielding = leaders, yielding
 
 
-class JunctionIDMVehicle(FastIntersectionIDMVehicle):
+class JunctionIDMVehicle(IntersectionIDMVehicle):
     """
     Surrounding vehicle of the junction traffic model: lane keeping along its route, IDM on the leader that the road's
     :class:`JunctionTraffic` found (path obstacles, or its stop line while it yields), no lane changes, no reversing.
@@ -269,7 +269,7 @@ class JunctionIDMVehicle(FastIntersectionIDMVehicle):
     centre-to-centre ``DISTANCE_WANTED`` of 7 m less one vehicle length).
     """
 
-    JAM_DISTANCE = FastIntersectionIDMVehicle.DISTANCE_WANTED - Vehicle.LENGTH
+    JAM_DISTANCE = IntersectionIDMVehicle.DISTANCE_WANTED - Vehicle.LENGTH
     MIN_SPEED = 0.0
     follows_junction_traffic = True
 
