@@ -29,6 +29,8 @@ ROUTE_MATCH_DISTANCE = 1.5
 """A vehicle inside the box drives a route whose centre line is within this distance of its centre (m)..."""
 ROUTE_MATCH_HEADING = np.radians(30.0)
 """... and whose heading is within this angle of its own (rad)."""
+HELD_SPEED = 1.0
+"""A foe slower than this at its stop line that must give way to a third vehicle is expected to stay (m/s)."""
 
 
 class ScriptedDriver:
@@ -172,7 +174,7 @@ class RuleBasedExpert(ScriptedDriver):
         comfort_acceleration: float = 3.0,
         comfort_deceleration: float = 3.0,
         perception_distance: float = 80.0,
-        yield_margin: float = 0.25,
+        yield_margin: float = 0.0,
     ) -> None:
         super().__init__(env)
         self.speed = speed
@@ -211,12 +213,31 @@ class RuleBasedExpert(ScriptedDriver):
             foe_speed = max(float(vehicle.speed), 0.0)
             for foe_path in self.possible_routes(vehicle):
                 foe_arc = float(foe_path.project(vehicle.position[None])[0][0])
-                has_priority = is_committed(foe_path, foe_arc, foe_speed) or has_right_of_way(
-                    path, arc, speed, foe_path, foe_arc, foe_speed
-                )
-                if has_priority and zone_conflict(
+                committed = is_committed(foe_path, foe_arc, foe_speed)
+                if not (committed or has_right_of_way(path, arc, speed, foe_path, foe_arc, foe_speed)):
+                    continue
+                if not zone_conflict(
                     junction, path, arc, speed, foe_path, foe_arc, foe_speed, self.comfort_acceleration, self.yield_margin
                 ):
+                    continue
+                if not committed and foe_speed < HELD_SPEED and self._is_held(vehicle, foe_path, foe_arc, others):
+                    continue  # it waits at its stop line for someone else, and will not pull out in front of the ego
+                return True
+        return False
+
+    def _is_held(self, foe, foe_path: RoutePath, foe_arc: float, others: list) -> bool:
+        """Whether a waiting foe must itself give way to a third vehicle now (the road rules, from perception)."""
+        junction = self.base.junction
+        for third in others:
+            if third is foe:
+                continue
+            third_speed = max(float(third.speed), 0.0)
+            for third_path in self.possible_routes(third):
+                third_arc = float(third_path.project(third.position[None])[0][0])
+                if (
+                    is_committed(third_path, third_arc, third_speed)
+                    or has_right_of_way(foe_path, foe_arc, 0.0, third_path, third_arc, third_speed)
+                ) and zone_conflict(junction, foe_path, foe_arc, 0.0, third_path, third_arc, third_speed):
                     return True
         return False
 
@@ -254,8 +275,8 @@ class RuleBasedExpert(ScriptedDriver):
         to_line = path.box_entry - 0.5 - (arc + ego.LENGTH / 2)
         committed = is_committed(path, arc, speed) and not (self.yielding and to_line > -0.5)
         self.yielding = not committed and self.must_yield(arc, speed, others)
-        if self.yielding and max(to_line, 0.0) < gap:
-            gap, leader_speed = max(to_line, 0.0), 0.0
+        if self.yielding and max(to_line, 0.0) + self.jam_distance < gap:
+            gap, leader_speed = max(to_line, 0.0) + self.jam_distance, 0.0  # stop at the line, not a jam distance before
         acceleration = self.comfort_acceleration * (1.0 - (speed / cruise) ** 4)
         if np.isfinite(gap):
             ab = self.comfort_acceleration * self.comfort_deceleration

@@ -34,6 +34,9 @@ PATH_HALF_WIDTH = Vehicle.WIDTH / 2 + CIRCLE_RADIUS + 0.2
 """A circle centre closer than this to a vehicle's path is on its path (m): half its width, the radius, 0.2 m."""
 PREDICTION_TIMES = (0.5, 1.0, 1.5)
 """Prediction times of vehicles in the box for the "about to occupy" test (s)."""
+UNEXPECTED_SPEED = 3.0
+"""The ego is predicted in the box ("about to occupy") only below this speed, and is a committed foe only for
+vehicles slower than this at their stop line (m/s)."""
 STOP_BRAKING = 5.0
 """Deceleration with which a vehicle must be able to stop before its stop line to still yield (m/s^2)."""
 STOP_LINE_GAP = 0.5
@@ -211,9 +214,23 @@ class JunctionTraffic:
         in_box = np.array(
             [arc + Vehicle.LENGTH / 2 >= p.box_entry and arc <= p.box_exit for arc, p in zip(arcs, paths, strict=True)]
         )
-        committed = [is_committed(p, arc, speed) for p, arc, speed in zip(paths, arcs, speeds, strict=True)]
         commanded = [i for i, v in enumerate(members) if getattr(v, "follows_junction_traffic", False)]
-        future = predicted_circles(circles[in_box], velocities[in_box])
+        # Committed foes: surrounding vehicles in the box or unable to stop before it; the ego once it is in the box,
+        # but only for vehicles that are slow at their stop line (nobody pulls out in front of a car that is crossing,
+        # while moving traffic with the right of way does not give way to an ego that enters without it; it still
+        # never drives into the ego, through the path obstacles above)
+        is_commanded = np.isin(np.arange(n), commanded)
+        committed = np.array(
+            [
+                is_committed(p, arc, speed) if is_commanded[i] else arc + Vehicle.LENGTH / 2 >= p.box_entry
+                for i, (p, arc, speed) in enumerate(zip(paths, arcs, speeds, strict=True))
+            ],
+            dtype=bool,
+        )
+        # "About to occupy": surrounding vehicles in the box, and the ego there while it is slow (a crawling or stopping
+        # car visibly takes the space; one that enters fast without the right of way is not anticipated)
+        predicted = in_box & (is_commanded | (speeds < UNEXPECTED_SPEED))
+        future = predicted_circles(circles[predicted], velocities[predicted])
         points = np.concatenate([circles.reshape(-1, 2), future.reshape(-1, 2)])
         all_arcs, all_laterals = self.junction.project_all(points) if n else (np.zeros((0, 0)), np.zeros((0, 0)))
         current, shape = 3 * n, future.shape[:-1]
@@ -227,7 +244,7 @@ class JunctionTraffic:
                 all_arcs[row, :current].reshape(n, 3),
                 all_laterals[row, :current].reshape(n, 3),
                 velocities,
-                in_box,
+                predicted,
                 all_arcs[row, current:].reshape(shape),
                 all_laterals[row, current:].reshape(shape),
             )
@@ -246,8 +263,9 @@ class JunctionTraffic:
             best = (float(gaps[i, j]), float(lead_speeds[i, j])) if n and np.isfinite(gaps[i, j]) else None
             to_line = path.box_entry - STOP_LINE_GAP - (arcs[i] + Vehicle.LENGTH / 2)
             decides = to_line <= YIELD_LOOKAHEAD and (id(vehicle) in self._yielding or not committed[i])
+            foe_committed = committed & (is_commanded | (speeds[i] < UNEXPECTED_SPEED))
             if decides and any(
-                (committed[j] or has_right_of_way(path, arcs[i], speeds[i], paths[j], arcs[j], speeds[j]))
+                (foe_committed[j] or has_right_of_way(path, arcs[i], speeds[i], paths[j], arcs[j], speeds[j]))
                 and zone_conflict(self.junction, path, arcs[i], speeds[i], paths[j], arcs[j], speeds[j])
                 for j in range(n)
                 if j != i
