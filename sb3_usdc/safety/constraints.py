@@ -358,7 +358,15 @@ def normalize_rows(matrix: np.ndarray, rhs: np.ndarray, eps: float = 1e-12) -> t
 
 
 def row_violation(matrix: np.ndarray, rhs: np.ndarray, u: np.ndarray) -> float:
-    """Largest violation ``max_i (b_i - A_i u)`` clipped at 0 (0 when every row holds)."""
+    """
+    Largest violation ``max_i (b_i - A_i u)`` clipped at 0 (0 when every row holds, or there are none).
+
+    A row that is not finite at ``u`` (NaN or infinite ``A_i`` or ``b_i``) counts as violated: ``inf``. (``np.max``
+    would return NaN and ``max(0, NaN)`` 0, i.e. "satisfied".)
+    """
     if len(rhs) == 0:
         return 0.0
-    return float(max(0.0, np.max(rhs - matrix @ u)))
+    gaps = rhs - matrix @ u
+    if not np.all(np.isfinite(gaps)):
+        return float("inf")
+    return float(max(0.0, np.max(gaps)))

@@ -185,9 +185,7 @@ class SafetyFilter:
 
     @staticmethod
     def qp_box(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
-        """The input box in QP units ``[a_lon, tan(delta_f)]``."""
-        if np.any(np.abs(scene.action_low[1:]) >= np.pi / 2) or np.any(np.abs(scene.action_high[1:]) >= np.pi / 2):
-            raise ValueError("Steering bounds must lie inside (-pi/2, pi/2)")
+        """The input box in QP units ``[a_lon, tan(delta_f)]`` (the scene's steering bounds lie inside (-pi/2, pi/2))."""
         return (
             np.array([scene.action_low[0], np.tan(scene.action_low[1])]),
             np.array([scene.action_high[0], np.tan(scene.action_high[1])]),

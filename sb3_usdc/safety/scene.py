@@ -43,6 +43,9 @@ class Scene:
     :param action_low: physical lower bounds ``[a_lon, delta_f]``, shape (2,)
     :param action_high: physical upper bounds ``[a_lon, delta_f]``, shape (2,)
     :param dt: duration of one control step (s)
+    :raises ValueError: for arrays of the wrong shape or with non-finite entries, obstacle arrays of different
+        lengths, a non-positive (or non-finite) wheelbase, radius or ``dt``, ``action_low >= action_high`` or steering
+        bounds outside ``(-pi/2, pi/2)``
     """
 
     ego_state: np.ndarray
@@ -62,6 +65,8 @@ class Scene:
             value = np.asarray(getattr(self, name), dtype=np.float64)
             if value.ndim != len(shape) or any(s is not None and s != v for s, v in zip(shape, value.shape, strict=True)):
                 raise ValueError(f"Scene.{name} must have shape {shape} (None = any), got {value.shape}")
+            if not np.all(np.isfinite(value)):
+                raise ValueError(f"Scene.{name} must be finite, got {value}")
             object.__setattr__(self, name, value)
 
         as_array("ego_state", (4,))
@@ -78,12 +83,19 @@ class Scene:
                 "Scene.obstacle_centers, obstacle_radii and obstacle_velocities must have the same length, "
                 f"got {n_obstacles}, {len(self.obstacle_radii)}, {len(self.obstacle_velocities)}"
             )
-        if self.wheelbase <= 0 or self.ego_radius <= 0 or self.dt <= 0:
+        if not all(np.isfinite(value) and value > 0 for value in (self.wheelbase, self.ego_radius, self.dt)):
             raise ValueError(
-                f"Scene.wheelbase, ego_radius and dt must be positive, got {self.wheelbase}, {self.ego_radius}, {self.dt}"
+                "Scene.wheelbase, ego_radius and dt must be finite and positive, "
+                f"got {self.wheelbase}, {self.ego_radius}, {self.dt}"
             )
+        if np.any(self.obstacle_radii <= 0):
+            raise ValueError(f"Scene.obstacle_radii must be positive, got {self.obstacle_radii}")
         if np.any(self.action_low >= self.action_high):
             raise ValueError(f"Scene.action_low must be below action_high, got {self.action_low} and {self.action_high}")
+        if np.any(np.abs(self.action_low[1:]) >= np.pi / 2) or np.any(np.abs(self.action_high[1:]) >= np.pi / 2):
+            raise ValueError(
+                f"Scene steering bounds must lie inside (-pi/2, pi/2), got {self.action_low[1]} and {self.action_high[1]}"
+            )
 
     def ego_circle_centers(self) -> np.ndarray:
         """Centres of the three ego circles (m), shape (3, 2)."""
