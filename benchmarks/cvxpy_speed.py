@@ -1,10 +1,12 @@
 """
 Per-solve latency of the cvxpy + Clarabel back-end of the safety QP (E28): before and after bypassing ``Problem.solve``.
 
-* ``before``: :class:`ProblemSolveCvxpyQP`, the back-end as it was (a copy kept here only): the parameter values
-  are assigned and ``Problem.solve(solver=CLARABEL, warm_start=False)`` is called on every solve.
-* ``after``: :class:`~sb3_usdc.safety.qp.CvxpyQP`, the same problems compiled once, the compiled parameter ->
-  Clarabel-data map applied directly and ``clarabel.DefaultSolver`` called (see ``_ParametricClarabel``).
+* ``before``: :class:`~sb3_usdc.safety.cvxpy_backend.CvxpyQP` with ``bypass_problem_solve=False`` (the back-end as
+  it was, and its fallback for unsupported cvxpy versions): the parameter values are assigned and
+  ``Problem.solve(solver=CLARABEL, warm_start=False)`` is called on every solve.
+* ``after``: :class:`~sb3_usdc.safety.cvxpy_backend.CvxpyQP`, the same problems compiled once, the compiled
+  parameter -> Clarabel-data map applied directly and ``clarabel.DefaultSolver`` called (see
+  ``_ParametricClarabel``).
 
 Both solve the same problems, interleaved (which one goes first alternates), on the rows of synthetic scenes and of
 scenes met along filtered random rollouts of the intersection environment (the scenes and the row building of
@@ -24,7 +26,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import os
-import time
 from functools import partial
 from typing import Any
 
@@ -37,82 +38,8 @@ from filter_speed import (  # benchmarks/ is on sys.path when run as a script
 )
 
 from sb3_usdc.safety import SafetyFilter
-from sb3_usdc.safety.qp import _CVXPY_STATUS, CvxpyQP, QPSolution
+from sb3_usdc.safety.cvxpy_backend import CvxpyQP
 from sb3_usdc.safety.scene import Scene
-
-
-class ProblemSolveCvxpyQP:
-    """
-    The cvxpy back-end before this change, for comparison only: ``Problem.solve`` on every call.
-
-    :param n_rows: number of constraint rows the problems are built for
-    :param soft_penalty: weight ``rho`` of the L1 slack in the soft problem
-    :param solver_options: extra Clarabel settings passed to ``Problem.solve``
-    """
-
-    def __init__(self, n_rows: int, soft_penalty: float = 100.0, solver_options: dict[str, Any] | None = None):
-        self.n_rows = n_rows
-        self.soft_penalty = soft_penalty
-        self.solver_options = dict(solver_options or {})
-        self._problems: dict[str, Any] | None = None
-
-    def _build(self) -> dict[str, Any]:
-        import cvxpy as cp
-
-        u = cp.Variable(2)
-        slack = cp.Variable(self.n_rows)
-        matrix = cp.Parameter((self.n_rows, 2))
-        rhs = cp.Parameter(self.n_rows)
-        u_ref = cp.Parameter(2)
-        low = cp.Parameter(2)
-        high = cp.Parameter(2)
-        distance = 0.5 * cp.sum_squares(u - u_ref)
-        box = [u >= low, u <= high]
-        hard = cp.Problem(cp.Minimize(distance), [matrix @ u >= rhs, *box])
-        soft = cp.Problem(
-            cp.Minimize(distance + self.soft_penalty * cp.sum(slack)), [matrix @ u + slack >= rhs, slack >= 0, *box]
-        )
-        return {"u": u, "matrix": matrix, "rhs": rhs, "u_ref": u_ref, "low": low, "high": high, "hard": hard, "soft": soft}
-
-    def _run(
-        self, kind: str, matrix: np.ndarray, rhs: np.ndarray, low: np.ndarray, high: np.ndarray, u_ref: np.ndarray
-    ) -> QPSolution:
-        import cvxpy as cp
-
-        if self._problems is None:
-            self._problems = self._build()
-        p = self._problems
-        n = len(rhs)
-        if n > self.n_rows:
-            raise ValueError(f"CvxpyQP was built for {self.n_rows} rows, got {n}")
-        padded_a = np.zeros((self.n_rows, 2))
-        padded_a[:n] = matrix
-        padded_b = np.full(self.n_rows, -1.0)
-        padded_b[:n] = rhs
-        p["matrix"].value, p["rhs"].value = padded_a, padded_b
-        p["u_ref"].value, p["low"].value, p["high"].value = u_ref, low, high
-        start = time.perf_counter()
-        try:
-            p[kind].solve(solver=cp.CLARABEL, warm_start=False, **self.solver_options)
-        except (cp.error.SolverError, ArithmeticError, ValueError) as error:
-            return QPSolution(None, "failed", time.perf_counter() - start, f"{type(error).__name__}: {error}")
-        elapsed = time.perf_counter() - start
-        raw = str(p[kind].status)
-        status = _CVXPY_STATUS.get(raw, "failed")
-        u = p["u"].value
-        if status in ("optimal", "inaccurate") and (u is None or not np.all(np.isfinite(u))):
-            status = "failed"
-        return QPSolution(None if u is None or status not in ("optimal", "inaccurate") else np.array(u), status, elapsed, raw)
-
-    def solve(self, matrix: np.ndarray, rhs: np.ndarray, low: np.ndarray, high: np.ndarray, u_ref: np.ndarray) -> QPSolution:
-        """Solve the hard QP."""
-        return self._run("hard", matrix, rhs, low, high, u_ref)
-
-    def solve_soft(
-        self, matrix: np.ndarray, rhs: np.ndarray, low: np.ndarray, high: np.ndarray, u_ref: np.ndarray
-    ) -> QPSolution:
-        """Solve the soft QP."""
-        return self._run("soft", matrix, rhs, low, high, u_ref)
 
 
 def compare(
@@ -162,7 +89,8 @@ def main() -> None:
         sources["intersection"] = env_scenes(args.steps)[0]
     after = SafetyFilter(backend="cvxpy").backend
     assert isinstance(after, CvxpyQP)
-    backends = {"before": ProblemSolveCvxpyQP(after.n_rows, after.soft_penalty), "after": after}
+    before = CvxpyQP(after.n_rows, after.soft_penalty, bypass_problem_solve=False)
+    backends = {"before": before, "after": after}
 
     load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
     print(f"{datetime.datetime.now():%Y-%m-%d %H:%M}, {os.cpu_count()} cores, load average {load}")

@@ -8,8 +8,9 @@ import pytest
 
 from sb3_usdc.safety import qp
 from sb3_usdc.safety.constraints import normalize_rows, row_violation
+from sb3_usdc.safety.cvxpy_backend import CvxpyQP
 from sb3_usdc.safety.filter import SafetyFilter
-from sb3_usdc.safety.qp import FEASIBILITY_TOL, CvxpyQP, ExactQP, ExactSoftQP, QPSolution, make_backend
+from sb3_usdc.safety.qp import FEASIBILITY_TOL, ExactQP, ExactSoftQP, QPSolution, make_backend
 from sb3_usdc.safety.scene import Scene
 
 LOW = np.array([-5.0, -1.0])
@@ -280,6 +281,37 @@ def test_cvxpy_backend_gives_what_problem_solve_gives(options):
             np.testing.assert_array_equal(solution.u, compiled.variable.value)
         seen.add((kind, solution.status))
     assert seen == {("hard", "optimal"), ("hard", "infeasible"), ("soft", "optimal")}
+
+
+def test_cvxpy_backend_falls_back_to_problem_solve_on_other_cvxpy_versions(monkeypatch):
+    """Another cvxpy version than the supported one: Problem.solve with a warning, the same solutions."""
+    import cvxpy as cp
+
+    from sb3_usdc.safety import cvxpy_backend
+
+    assert cvxpy_backend.cvxpy_internals_supported(cp.__version__), "the installed cvxpy is the supported one"
+    assert cvxpy_backend.cvxpy_internals_supported("1.9.0") and not cvxpy_backend.cvxpy_internals_supported("1.10.0")
+    rng = np.random.default_rng(5)
+    problems = [random_feasible_problem(rng, int(rng.integers(1, 11))) for _ in range(10)]
+    direct = CvxpyQP(n_rows=10)
+    direct.solve(*problems[0][:2], LOW, HIGH, problems[0][2])  # builds its problems (lazily) before the patch
+    monkeypatch.setattr(cp, "__version__", "1.10.0")
+    fallback = CvxpyQP(n_rows=10)
+    with pytest.warns(UserWarning, match="Problem.solve"):
+        fallback.solve(*problems[0][:2], LOW, HIGH, problems[0][2])
+    assert all(isinstance(p, cvxpy_backend._ProblemSolve) for p in fallback._problems.values())
+    for matrix, rhs, u_ref in problems:
+        for method in ("solve", "solve_soft"):
+            a = getattr(direct, method)(matrix, rhs, LOW, HIGH, u_ref)
+            b = getattr(fallback, method)(matrix, rhs, LOW, HIGH, u_ref)
+            assert a.status == b.status and a.raw_status == b.raw_status
+            np.testing.assert_array_equal(a.u, b.u)
+    assert all(isinstance(p, cvxpy_backend._ParametricClarabel) for p in direct._problems.values())
+    # asked for explicitly: no warning
+    monkeypatch.undo()
+    explicit = CvxpyQP(n_rows=10, bypass_problem_solve=False)
+    explicit.solve(*problems[0][:2], LOW, HIGH, problems[0][2])
+    assert all(isinstance(p, cvxpy_backend._ProblemSolve) for p in explicit._problems.values())
 
 
 def test_cvxpy_backend_pickles_without_its_problem():

@@ -1,8 +1,9 @@
 """Uncertainty-embedded HOCBF safety filter (paper section III-B): TTCBF rows, QP back-ends, wrapper, callback."""
 
 from sb3_usdc.safety.callbacks import SafetyFilterCallback, attach_model, find_safety_filter
+from sb3_usdc.safety.cvxpy_backend import CvxpyQP
 from sb3_usdc.safety.filter import FilterResult, SafetyFilter, critic_vote, uncertainty_margin
-from sb3_usdc.safety.qp import CvxpyQP, ExactQP, ExactSoftQP
+from sb3_usdc.safety.qp import ExactQP, ExactSoftQP
 from sb3_usdc.safety.scene import Scene
 from sb3_usdc.safety.wrapper import HOCBFSafetyFilter
 

@@ -31,7 +31,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from sb3_usdc.safety.constraints import ROAD_MODELS, normalize_rows, row_violation, select_pairs, ttcbf_rows
-from sb3_usdc.safety.qp import BACKENDS, CvxpyQP, ExactSoftQP, QPSolution, make_backend
+from sb3_usdc.safety.cvxpy_backend import CvxpyQP
+from sb3_usdc.safety.qp import BACKENDS, ExactSoftQP, QPSolution, make_backend
 from sb3_usdc.safety.scene import Scene
 
 MARGIN_FORMS = ("multiplicative", "additive")
