@@ -33,13 +33,13 @@ import numpy as np
 from filter_speed import (  # benchmarks/ is on sys.path when run as a script
     binding_problem,
     env_scenes,
-    synthetic_scenes,
     timed,
 )
 
 from sb3_usdc.safety import SafetyFilter
 from sb3_usdc.safety.cvxpy_backend import CvxpyQP
 from sb3_usdc.safety.scene import Scene
+from sb3_usdc.safety.synthetic import random_scenes
 
 
 def compare(
@@ -84,7 +84,7 @@ def main() -> None:
     import scipy
 
     u_rl = np.array([3.0, 0.0])  # full throttle, straight: the filter has work to do
-    sources = {"synthetic": synthetic_scenes(args.steps)}
+    sources = {"synthetic": random_scenes(args.steps)}
     if not args.no_env:
         sources["intersection"] = env_scenes(args.steps)[0]
     after = SafetyFilter(backend="cvxpy").backend

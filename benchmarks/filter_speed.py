@@ -47,7 +47,7 @@ from sb3_usdc.common.uncertainty import (
 from sb3_usdc.safety import HOCBFSafetyFilter, SafetyFilter
 from sb3_usdc.safety.constraints import linearize_rows, normalize_rows, select_pairs
 from sb3_usdc.safety.scene import Scene
-from sb3_usdc.safety.synthetic import SyntheticSceneEnv
+from sb3_usdc.safety.synthetic import random_scenes
 from sb3_usdc.safety.wrapper import one_torch_thread
 
 # (label, wrapper mode or None for the bare env, back-end, estimator class); "usdc" adds the critic calls of an
@@ -126,21 +126,6 @@ def usdc_estimator(
 
     model = USDC("MlpPolicy", env, seed=0)
     return estimator_class(model.policy, filled_tracker(model.uncertainty_buffer_size, rng), model.cvar_beta)
-
-
-def synthetic_scenes(n: int, seed: int = 0) -> list[Scene]:
-    """Random scenes: the ego at 4-10 m/s among 1-5 vehicles within 30 m, a kerb 2-4 m to the left."""
-    rng = np.random.default_rng(seed)
-    scenes = []
-    for _ in range(n):
-        n_vehicles = int(rng.integers(1, 6))
-        vehicles = np.column_stack(
-            [rng.uniform(5, 30, n_vehicles), rng.uniform(-12, 12, n_vehicles), rng.uniform(-np.pi, np.pi, n_vehicles)]
-        )
-        vehicles = np.column_stack([vehicles, rng.uniform(0, 9, n_vehicles)])
-        env = SyntheticSceneEnv(ego_state=(0.0, 0.0, rng.uniform(4, 10), 0.0), vehicles=vehicles, kerb_y=rng.uniform(2, 4))
-        scenes.append(env.scene())
-    return scenes
 
 
 def env_scenes(n: int, seed: int = 0) -> tuple[list[Scene], list[np.ndarray]]:
@@ -324,7 +309,7 @@ def main() -> None:
     th.set_num_threads(args.torch_threads)  # as a training process would; the wrapper scopes its critic calls to 1
     u_rl = np.array([3.0, 0.0])  # full throttle, straight: the filter has work to do
 
-    sources = {"synthetic": synthetic_scenes(args.steps)}
+    sources = {"synthetic": random_scenes(args.steps)}
     if not args.no_env:
         sources["intersection"], observations = env_scenes(args.steps)
 

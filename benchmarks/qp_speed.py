@@ -25,12 +25,13 @@ import time
 
 import numpy as np
 import torch as th
-from filter_speed import binding_problem, env_scenes, synthetic_scenes
+from filter_speed import binding_problem, env_scenes
 
 from sb3_usdc.safety import SafetyFilter
 from sb3_usdc.safety.constraints import select_pairs
 from sb3_usdc.safety.qp import FEASIBILITY_TOL, ExactQP, QPSolution
 from sb3_usdc.safety.scene import Scene
+from sb3_usdc.safety.synthetic import random_scenes
 
 Problem = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
@@ -147,7 +148,7 @@ def main() -> None:
     args = parser.parse_args()
     th.set_num_threads(1)
     rng = np.random.default_rng(0)
-    sources = {"synthetic": synthetic_scenes(args.scenes)}
+    sources = {"synthetic": random_scenes(args.scenes)}
     if not args.no_env:
         sources["intersection"] = env_scenes(args.scenes)[0]
     problems = {source: scene_problems(scenes, rng) for source, scenes in sources.items()}

@@ -155,3 +155,21 @@ def min_barrier(scene: Scene) -> float:
     radii = np.tile(radii, 3)
     pairs = BarrierPairs(offsets, points, np.zeros_like(points), radii, np.zeros(len(radii), dtype=bool))
     return float(np.min(barrier_values(scene.ego_state, pairs)))
+
+
+def random_scenes(n: int, seed: int = 0) -> list[Scene]:
+    """
+    Random scenes (benchmarks, fuzz tests): the ego at 4-10 m/s heading +x among 1-5 vehicles 5-30 m ahead and up to
+    12 m to either side, any heading, 0-9 m/s, with a kerb 2-4 m to the left.
+    """
+    rng = np.random.default_rng(seed)
+    scenes = []
+    for _ in range(n):
+        n_vehicles = int(rng.integers(1, 6))
+        vehicles = np.column_stack(
+            [rng.uniform(5, 30, n_vehicles), rng.uniform(-12, 12, n_vehicles), rng.uniform(-np.pi, np.pi, n_vehicles)]
+        )
+        vehicles = np.column_stack([vehicles, rng.uniform(0, 9, n_vehicles)])
+        env = SyntheticSceneEnv(ego_state=(0.0, 0.0, rng.uniform(4, 10), 0.0), vehicles=vehicles, kerb_y=rng.uniform(2, 4))
+        scenes.append(env.scene())
+    return scenes
