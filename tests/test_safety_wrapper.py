@@ -1,10 +1,12 @@
 """HOCBFSafetyFilter: configuration, modes, the critic vote (E31), pickling, and the callback under VecEnvs."""
 
 import pickle
+import warnings
 
 import gymnasium as gym
 import numpy as np
 import pytest
+from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 from sb3_usdc.common.uncertainty import UncertaintyEstimate
@@ -266,31 +268,53 @@ def test_filter_on_the_intersection_environment():
     assert stages & {"hard", "soft"}  # the filter had work to do
 
 
-def test_callback_sets_process_default_for_filters_without_estimator():
+def tiny_usdc(env) -> USDC:
+    return USDC(
+        "MlpPolicy", env, n_critics=2, n_quantiles=4, learning_starts=5, batch_size=8, buffer_size=100,
+        policy_kwargs=dict(net_arch=[8]),
+    )  # fmt: skip
+
+
+def test_callback_attaches_the_evaluation_envs_of_eval_callbacks():
+    """rl-zoo3's train passes an EvalCallback beside SafetyFilterCallback: its filters get the estimator explicitly."""
+    from stable_baselines3.common.callbacks import EvalCallback
+
+    from sb3_usdc.safety.wrapper import _PROCESS_DEFAULT
+
+    eval_env = DummyVecEnv([lambda: Monitor(HOCBFSafetyFilter(SyntheticSceneEnv(max_steps=5), mode="usdc"))])
+    model = tiny_usdc(HOCBFSafetyFilter(SyntheticSceneEnv(), mode="usdc"))
+    callback = SafetyFilterCallback()
+    evaluation = EvalCallback(eval_env, eval_freq=6, n_eval_episodes=1)  # raises in the eval env without an estimator
+    model.learn(12, callback=[callback, evaluation])
+    assert callback.n_filters == 1 and callback.n_evaluation_filters == 1 and evaluation.n_calls == 12
+    assert find_safety_filter(eval_env.envs[0]).estimator.policy is model.policy
+    assert _PROCESS_DEFAULT["estimator"] is None  # not set without process_default=True
+
+
+def test_process_default_is_opt_in_and_warns_once():
     from sb3_usdc.safety.wrapper import _PROCESS_DEFAULT
 
     class CheckEvalFilter(SafetyFilterCallback):
         def _on_step(self) -> bool:
-            # an env the callback never saw (as rl-zoo3's evaluation env) still filters in usdc mode
+            # an env the callback never saw, in no EvalCallback: it uses the process default, with one warning
             eval_env = HOCBFSafetyFilter(SyntheticSceneEnv(), mode="usdc")
             eval_env.reset(seed=0)
-            eval_env.step(np.zeros(2, dtype=np.float32))
-            self.checked = True
+            with warnings.catch_warnings(record=True) as record:
+                warnings.simplefilter("always")
+                eval_env.step(np.zeros(2, dtype=np.float32))
+                eval_env.step(np.zeros(2, dtype=np.float32))
+            self.warnings = [str(w.message) for w in record]
             return super()._on_step()
 
-    model = USDC(
-        "MlpPolicy",
-        HOCBFSafetyFilter(SyntheticSceneEnv(), mode="usdc"),
-        n_critics=2,
-        n_quantiles=4,
-        learning_starts=5,
-        batch_size=8,
-        buffer_size=100,
-        policy_kwargs=dict(net_arch=[8]),
-    )
+    model = tiny_usdc(HOCBFSafetyFilter(SyntheticSceneEnv(), mode="usdc"))
+    callback = CheckEvalFilter(process_default=True)
+    model.learn(2, callback=callback)
+    assert len(callback.warnings) == 1 and "process default" in callback.warnings[0]
+    assert _PROCESS_DEFAULT["estimator"] is None
+    # without the opt-in, such a filter has no estimator
     callback = CheckEvalFilter()
-    model.learn(10, callback=callback)
-    assert callback.checked and _PROCESS_DEFAULT["estimator"] is None
+    with pytest.raises(RuntimeError, match="attach_model"):
+        model.learn(2, callback=callback)
 
 
 def test_direct_mode_drives_straight_through_the_empty_intersection():

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 import gymnasium as gym
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalCallback, EventCallback
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 
 from sb3_usdc.safety.wrapper import HOCBFSafetyFilter, set_process_default_estimator
@@ -26,6 +26,34 @@ def _innermost_vec_env(env: VecEnv) -> VecEnv:
     return env
 
 
+def _in_this_process(env: gym.Env | VecEnv) -> bool:
+    """Whether the filters of ``env`` run in this process (single env, ``DummyVecEnv``): they share the live estimator."""
+    return not isinstance(env, VecEnv) or isinstance(_innermost_vec_env(env), DummyVecEnv)
+
+
+def _holds_safety_filter(env: gym.Env | VecEnv) -> bool:
+    if isinstance(env, VecEnv):
+        return any(env.env_is_wrapped(HOCBFSafetyFilter))
+    return find_safety_filter(env) is not None
+
+
+def evaluation_envs(callback: BaseCallback | None) -> list[gym.Env | VecEnv]:
+    """
+    The evaluation environments of every ``EvalCallback`` in ``callback`` (looked for through ``CallbackList`` and
+    the child callbacks of ``EventCallback``), e.g. the one rl-zoo3's ``train`` adds.
+    """
+    envs, stack = [], [callback]
+    while stack:
+        current = stack.pop()
+        if isinstance(current, CallbackList):
+            stack.extend(current.callbacks)
+        if isinstance(current, EventCallback):
+            stack.append(current.callback)
+        if isinstance(current, EvalCallback):
+            envs.append(current.eval_env)
+    return envs
+
+
 def attach_model(env: gym.Env | VecEnv, model: Any, copy: bool | None = None) -> int:
     """
     Give every safety filter in ``env`` the uncertainty estimator of ``model`` (e.g. for evaluation after loading).
@@ -41,8 +69,7 @@ def attach_model(env: gym.Env | VecEnv, model: Any, copy: bool | None = None) ->
         indices = [i for i, wrapped in enumerate(env.env_is_wrapped(HOCBFSafetyFilter)) if wrapped]
         if not indices:
             raise ValueError("attach_model: no environment of this VecEnv is wrapped in HOCBFSafetyFilter")
-        local = isinstance(_innermost_vec_env(env), DummyVecEnv)
-        estimator = model.uncertainty_estimator(copy=(not local) if copy is None else copy)
+        estimator = model.uncertainty_estimator(copy=(not _in_this_process(env)) if copy is None else copy)
         env.env_method("set_safety_estimator", estimator, indices=indices)
         return len(indices)
     wrapper = find_safety_filter(env)
@@ -55,36 +82,49 @@ def attach_model(env: gym.Env | VecEnv, model: Any, copy: bool | None = None) ->
 class SafetyFilterCallback(BaseCallback):
     """
     At training start, hands ``model.uncertainty_estimator()`` to every :class:`HOCBFSafetyFilter` of the
-    training env (:func:`attach_model`): the live estimator for ``DummyVecEnv``, CPU copies for ``SubprocVecEnv``
-    that are refreshed every ``update_freq`` calls of ``env.step`` (the live one needs no refresh). During
-    ``learn()`` the live estimator is also the process default for filters that have none, e.g. the evaluation env
-    of rl-zoo3's ``EvalCallback`` (a ``DummyVecEnv`` in the training process).
+    training env and of the evaluation envs of every ``EvalCallback`` passed to the same ``learn()`` call (e.g.
+    rl-zoo3's; :func:`attach_model`): the live estimator where the filters run in this process (single env,
+    ``DummyVecEnv``), CPU copies for ``SubprocVecEnv`` that are refreshed every ``update_freq`` calls of
+    ``env.step`` (the live one needs no refresh).
 
     :param update_freq: refresh period of the copies, in vectorised steps (0: never refresh)
+    :param process_default: also make the live estimator the process default for filters that have none during
+        ``learn()`` (:func:`~sb3_usdc.safety.wrapper.set_process_default_estimator`; they warn once), e.g. for
+        evaluation envs that no ``EvalCallback`` holds; off by default
     :param verbose: verbosity
     """
 
-    def __init__(self, update_freq: int = 1000, verbose: int = 0):
+    def __init__(self, update_freq: int = 1000, process_default: bool = False, verbose: int = 0):
         super().__init__(verbose)
         if update_freq < 0:
             raise ValueError(f"update_freq must be >= 0, got {update_freq}")
         self.update_freq = update_freq
+        self.process_default = process_default
         self.n_filters = 0
+        self.n_evaluation_filters = 0
         self.n_refreshes = 0
-        self._shares_live = True
+        self._copied: list[gym.Env | VecEnv] = []
 
     def _on_training_start(self) -> None:
         self.n_filters = attach_model(self.training_env, self.model)
-        set_process_default_estimator(self.model.uncertainty_estimator())
-        self._shares_live = isinstance(_innermost_vec_env(self.training_env), DummyVecEnv)
+        evaluation = [env for env in evaluation_envs(self.locals.get("callback")) if _holds_safety_filter(env)]
+        self.n_evaluation_filters = sum(attach_model(env, self.model) for env in evaluation)
+        self._copied = [env for env in (self.training_env, *evaluation) if not _in_this_process(env)]
+        if self.process_default:
+            set_process_default_estimator(self.model.uncertainty_estimator())
         if self.verbose >= 1:
-            print(f"SafetyFilterCallback: estimator attached to {self.n_filters} filter(s)")
+            print(
+                f"SafetyFilterCallback: estimator attached to {self.n_filters} training and "
+                f"{self.n_evaluation_filters} evaluation filter(s)"
+            )
 
     def _on_step(self) -> bool:
-        if not self._shares_live and self.update_freq > 0 and self.n_calls % self.update_freq == 0:
-            attach_model(self.training_env, self.model)
+        if self._copied and self.update_freq > 0 and self.n_calls % self.update_freq == 0:
+            for env in self._copied:
+                attach_model(env, self.model)
             self.n_refreshes += 1
         return True
 
     def _on_training_end(self) -> None:
-        set_process_default_estimator(None)
+        if self.process_default:
+            set_process_default_estimator(None)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any, Protocol
@@ -27,13 +28,19 @@ class Estimator(Protocol):
 # critics vote for u_RL
 VOTING_STAGES = ("hard", "relaxed")
 
-# Estimator of the model being trained in this process, for filters that were given none (e.g. the evaluation env
-# that rl-zoo3's EvalCallback builds with the same wrapper): set by SafetyFilterCallback for the duration of learn().
+# Estimator for filters that were given none, set only by an explicit set_process_default_estimator() call (e.g.
+# sb3_usdc.zoo.ZooUSDC.load for rl-zoo3's enjoy, or SafetyFilterCallback(process_default=True)); filters that use
+# it warn once.
 _PROCESS_DEFAULT: dict[str, Estimator | None] = {"estimator": None}
 
 
 def set_process_default_estimator(estimator: Estimator | None) -> None:
-    """Estimator used by every :class:`HOCBFSafetyFilter` of this process that has none of its own (None clears it)."""
+    """
+    Estimator used by every :class:`HOCBFSafetyFilter` of this process that has none of its own (None clears it).
+
+    Opt-in and process-wide: prefer :func:`~sb3_usdc.safety.callbacks.attach_model` on the environment. A filter
+    that falls back on this default warns once.
+    """
     _PROCESS_DEFAULT["estimator"] = estimator
 
 
@@ -71,9 +78,9 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
       ``soft`` and ``emergency`` stages the filtered action is executed. Needs an estimator (``estimator=`` or
       :meth:`set_safety_estimator`, which
       :class:`~sb3_usdc.safety.callbacks.SafetyFilterCallback` and
-      :func:`~sb3_usdc.safety.callbacks.attach_model` call); a filter without one uses the process default that
-      :class:`~sb3_usdc.safety.callbacks.SafetyFilterCallback` sets during ``learn()`` (so evaluation envs built
-      in the training process, as rl-zoo3's, work); stepping with neither raises ``RuntimeError``.
+      :func:`~sb3_usdc.safety.callbacks.attach_model` call); a filter without one uses the process default where
+      one was set explicitly (:func:`set_process_default_estimator`, with a warning, once per filter); stepping
+      with neither raises ``RuntimeError``.
     * ``"direct"``: always ``u_CBF`` with the plain margin ``W(0) = Gamma * dt^3`` (the paper's Dir-CBF baseline).
     * ``"off"``: ``u_RL`` unchanged (the report is still written).
 
@@ -111,6 +118,7 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
         self.safety_filter = SafetyFilter(**filter_kwargs)
         self._last_obs: Any = None
         self._report: dict[str, Any] = {}
+        self._warned_default = False
 
     def set_safety_estimator(self, estimator: Estimator | None) -> None:
         """Attach (or, with None, detach) the uncertainty estimator used in mode ``"usdc"``."""
@@ -150,12 +158,7 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
         cvar_rl = None
         sigma_ju = 0.0
         if self.mode == "usdc":
-            estimator = self.estimator or _PROCESS_DEFAULT["estimator"]
-            if estimator is None:
-                raise RuntimeError(
-                    "HOCBFSafetyFilter(mode='usdc') has no uncertainty estimator: train with SafetyFilterCallback, "
-                    "call sb3_usdc.safety.attach_model(env, model) or set_safety_estimator(...) first"
-                )
+            estimator = self._estimator()
             with one_torch_thread():
                 estimate = estimator.evaluate(self._last_obs, u_rl[None].astype(np.float32))
             sigma_ju = float(estimate.sigma_ju[0])
@@ -182,6 +185,26 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
             executed = u_rl if use_rl else u_cbf
         report["executed"] = "rl" if executed is u_rl else "cbf"
         return self._finish(report, executed, start)
+
+    def _estimator(self) -> Estimator:
+        """This filter's estimator, else the process default (with a warning, once), else ``RuntimeError``."""
+        if self.estimator is not None:
+            return self.estimator
+        default = _PROCESS_DEFAULT["estimator"]
+        if default is None:
+            raise RuntimeError(
+                "HOCBFSafetyFilter(mode='usdc') has no uncertainty estimator: train with SafetyFilterCallback, "
+                "call sb3_usdc.safety.attach_model(env, model) or set_safety_estimator(...) first"
+            )
+        if not self._warned_default:
+            warnings.warn(
+                "HOCBFSafetyFilter(mode='usdc') has no estimator of its own and uses the process default "
+                "(set_process_default_estimator, e.g. by sb3_usdc.zoo.ZooUSDC.load); attach one explicitly with "
+                "sb3_usdc.safety.attach_model(env, model)",
+                stacklevel=3,
+            )
+            self._warned_default = True
+        return default
 
     def _finish(self, report: dict[str, Any], executed: np.ndarray, start: float) -> np.ndarray:
         out = executed.astype(self.action_space.dtype)
