@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from sb3_usdc.safety import qp
-from sb3_usdc.safety.constraints import normalize_rows, row_violation
+from sb3_usdc.safety.constraints import TTCBFRows, normalize_rows, row_violation
 from sb3_usdc.safety.cvxpy_backend import CvxpyQP
-from sb3_usdc.safety.filter import SafetyFilter
+from sb3_usdc.safety.filter import LadderProblem, LinearRows, SafetyFilter, SolveLog, StageOutcome
 from sb3_usdc.safety.qp import FEASIBILITY_TOL, ExactQP, ExactSoftQP, QPSolution, make_backend
 from sb3_usdc.safety.scene import Scene
 
@@ -411,15 +411,30 @@ def test_filter_steering_is_limited_by_lateral_acceleration_unless_u_rl_steers_m
     np.testing.assert_allclose(unlimited, (LOW, HIGH))
 
 
+def linear_ladder(
+    flt: SafetyFilter, matrix: np.ndarray, rhs: np.ndarray, road: np.ndarray, target: np.ndarray, statuses: list | None = None
+) -> StageOutcome:
+    """The ladder on rows that are linear in u, ``g_i(u) = A_i u - b_i`` (no margin), over the box LOW, HIGH."""
+    rows = TTCBFRows(h=np.ones(len(rhs)), coefficients=np.column_stack([-rhs, matrix, np.zeros((len(rhs), 2))]))
+    problem = LadderProblem(
+        rows=rows, linear=LinearRows.around(rows, target), road=road, low=LOW, high=HIGH, target=target, w_full=0.0,
+        w_plain=0.0,
+    )  # fmt: skip
+    log = SolveLog()
+    outcome = flt._ladder(problem, log)
+    if statuses is not None:
+        statuses.extend(log.statuses)
+    return outcome
+
+
 def test_soft_stage_brakes_for_the_car_ahead_whatever_the_car_behind_wants():
     """Infeasible both ways (a car ahead wants a <= -10, one closing from behind a >= 5): brake, do not trade."""
     flt = SafetyFilter()
-    matrix, rhs, norms = normalize_rows(np.array([[-1.0, 0.0], [1.0, 0.0]]), np.array([10.0, 5.0]))
-    obstacles = np.zeros(2, dtype=bool)
-    u, stage, _, violation, _ = flt._ladder(matrix, rhs, norms, obstacles, LOW, HIGH, np.array([2.0, 0.3]), 0.0, 0.0, [])
-    assert stage == "soft"
-    np.testing.assert_allclose(u, [-5.0, 0.3], atol=1e-6)
-    assert violation == pytest.approx(10.0)  # the rear row is still reported
+    matrix, rhs = np.array([[-1.0, 0.0], [1.0, 0.0]]), np.array([10.0, 5.0])
+    outcome = linear_ladder(flt, matrix, rhs, np.zeros(2, dtype=bool), np.array([2.0, 0.3]))
+    assert outcome.stage == "soft" and not outcome.meets_rows
+    np.testing.assert_allclose(outcome.u, [-5.0, 0.3], atol=1e-6)
+    assert outcome.max_violation == pytest.approx(10.0)  # the rear row is still reported
 
 
 @pytest.mark.parametrize("backend", ["fast", "cvxpy"])
@@ -430,21 +445,20 @@ def test_soft_stage_steers_to_meet_the_road_rows(backend):
     u_RL's steering.
     """
     flt = SafetyFilter(backend=backend)
-    matrix, rhs, norms = normalize_rows(np.array([[-1.0, 0.0], [0.0, -1.0]]), np.array([10.0, -0.1]))
-    road = np.array([False, True])
+    matrix, rhs = np.array([[-1.0, 0.0], [0.0, -1.0]]), np.array([10.0, -0.1])
+    road, target = np.array([False, True]), np.array([2.0, 0.3])
     statuses: list[str] = []
-    u, stage, _, violation, _ = flt._ladder(matrix, rhs, norms, road, LOW, HIGH, np.array([2.0, 0.3]), 0.0, 0.0, statuses)
-    assert stage == "soft", statuses
-    np.testing.assert_allclose(u, [-5.0, 0.1], atol=1e-6)
-    assert violation == pytest.approx(5.0)  # the car's row, a_min = -5 against -10
-    u, stage, _, _, _ = flt._ladder(matrix, rhs, norms, np.zeros(2, dtype=bool), LOW, HIGH, np.array([2.0, 0.3]), 0.0, 0.0, [])
-    assert stage == "soft"
-    np.testing.assert_allclose(u, [-5.0, 0.3], atol=1e-6)
+    outcome = linear_ladder(flt, matrix, rhs, road, target, statuses)
+    assert outcome.stage == "soft", statuses
+    np.testing.assert_allclose(outcome.u, [-5.0, 0.1], atol=1e-6)
+    assert outcome.max_violation == pytest.approx(5.0)  # the car's row, a_min = -5 against -10
+    outcome = linear_ladder(flt, matrix, rhs, np.zeros(2, dtype=bool), target)
+    assert outcome.stage == "soft"
+    np.testing.assert_allclose(outcome.u, [-5.0, 0.3], atol=1e-6)
     # soft_steering="rl": u_RL's steering whatever the road rows say
-    rl = SafetyFilter(backend=backend, soft_steering="rl")
-    u, stage, _, _, _ = rl._ladder(matrix, rhs, norms, road, LOW, HIGH, np.array([2.0, 0.3]), 0.0, 0.0, [])
-    assert stage == "soft"
-    np.testing.assert_allclose(u, [-5.0, 0.3], atol=1e-6)
+    outcome = linear_ladder(SafetyFilter(backend=backend, soft_steering="rl"), matrix, rhs, road, target)
+    assert outcome.stage == "soft"
+    np.testing.assert_allclose(outcome.u, [-5.0, 0.3], atol=1e-6)
 
 
 def test_emergency_action_brakes_fully_with_the_rl_steering():
@@ -493,10 +507,9 @@ def test_filter_rejects_bad_configuration():
 def test_soft_stage_stays_well_scaled_with_unreachable_rows():
     """A row no action in the box can meet (e.g. a stopped ego already overlapping) must not break the soft solve."""
     flt = SafetyFilter()
-    matrix, rhs, norms = normalize_rows(np.array([[1.0, 0.0], [0.0, 1.0]]), np.array([1e6, 0.5]))
+    matrix, rhs = np.array([[1.0, 0.0], [0.0, 1.0]]), np.array([1e6, 0.5])
     target = np.array([2.0, 0.0])
-    obstacles = np.zeros(2, dtype=bool)
-    u, stage, _, violation, _ = flt._ladder(matrix, rhs, norms, obstacles, LOW, HIGH, target, 0.0, 0.0, statuses := [])
-    assert stage == "soft", statuses
-    np.testing.assert_allclose(u, target, atol=1e-5)  # never above the acceleration of u_RL, its steering kept
-    assert violation == pytest.approx(1e6 - 2.0)
+    outcome = linear_ladder(flt, matrix, rhs, np.zeros(2, dtype=bool), target, statuses := [])
+    assert outcome.stage == "soft", statuses
+    np.testing.assert_array_equal(outcome.u, target)  # never above the acceleration of u_RL, its steering kept
+    assert outcome.max_violation == pytest.approx(1e6 - 2.0) and not outcome.meets_rows

@@ -3,8 +3,10 @@
 import numpy as np
 import pytest
 
-from sb3_usdc.safety.constraints import row_violation
+from sb3_usdc.safety import SafetyFilter
+from sb3_usdc.safety.constraints import row_violation, select_pairs, ttcbf_rows
 from sb3_usdc.safety.scene import Scene
+from sb3_usdc.safety.synthetic import SyntheticSceneEnv
 
 VALID = dict(
     ego_state=np.array([0.0, 0.0, 8.0, 0.0]),
@@ -55,3 +57,38 @@ def test_non_finite_rows_count_as_violated():
         assert row_violation(matrix, np.array(rhs), u) == np.inf
     assert row_violation(np.array([[np.nan, 0.0], [0.0, 1.0]]), np.array([-1.0, -1.0]), u) == np.inf
     assert row_violation(np.zeros((0, 2)), np.zeros(0), u) == 0.0
+
+
+def test_safety_filter_rejects_non_finite_inputs():
+    flt, scene = SafetyFilter(), SyntheticSceneEnv(vehicles=((15.0, 0.0, 0.0, 0.0),), dt=0.1).scene()
+    with pytest.raises(ValueError, match="finite physical action"):
+        flt.solve(scene, np.array([np.nan, 0.0]))
+    with pytest.raises(ValueError, match="finite sigma_ju"):
+        flt.solve(scene, np.array([1.0, 0.0]), sigma_ju=float("nan"))
+
+
+# --- the exact TTCBF condition of offset circles -------------------------------------------------------------------
+
+
+def linearisation_scene() -> Scene:
+    """6.4 m/s among two cars with a kerb 2.4 m to the left: the hard QP's solution for u_RL (steering 0.32 rad) is
+    not on the exact TTCBF condition of the offset circles' rows when they are linearised around u_RL."""
+    vehicles = np.array([[26.912, -3.933, -0.312, 2.076], [6.464, -8.393, 1.862, 0.468]])
+    return SyntheticSceneEnv(ego_state=(0.0, 0.0, 6.427, 0.0), vehicles=vehicles, kerb_y=2.397).scene()
+
+
+@pytest.mark.parametrize("backend", ["fast", "cvxpy"])
+def test_hard_solution_is_rechecked_on_the_exact_condition_and_relinearised(backend):
+    scene, u_rl = linearisation_scene(), np.array([-0.14691379, 0.32129519])
+    # one linearisation: its solution breaks the exact condition by 0.012 m^2, so the stage is passed over
+    once = SafetyFilter(backend=backend, n_linearizations=1).solve(scene, u_rl)
+    assert once.stage == "soft" and "hard:exact condition violated" in " ".join(once.statuses)
+    # default: linearised again around that solution, the second solution meets the exact condition
+    result = SafetyFilter(backend=backend).solve(scene, u_rl)
+    assert result.stage == "hard" and result.linearizations == 2 and result.meets_rows
+    flt = SafetyFilter()
+    pairs = select_pairs(scene, flt.n_obstacles, flt.n_boundary)
+    rows = ttcbf_rows(scene.ego_state, pairs, scene.wheelbase, scene.dt, flt.decay)
+    u = np.array([result.action[0], np.tan(result.action[1])])
+    gaps = rows.values(u) - result.margin  # g_i(u) - W of E25 at the executed action
+    assert result.ttcbf_residual == pytest.approx(gaps.min()) and gaps.min() >= -1e-6

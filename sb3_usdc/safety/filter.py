@@ -8,29 +8,33 @@ returned because a solve failed):
 
 1. ``"none"``: the clipped ``u_RL`` already meets the exact TTCBF condition ``g_i(u_RL) >= W(sigma_JU)`` of every
    row: no solve.
-2. ``"hard"``: the QP with the full margin ``W(sigma_JU)``.
-3. ``"relaxed"``: the QP with the plain TTCBF margin ``W(0) = Gamma * dt^3`` (skipped when ``W(sigma_JU) = W(0)``).
+2. ``"hard"``: the QP with the full margin ``W(sigma_JU)``, its solution re-checked on the exact condition (the rows
+   of offset circles are linearised around ``u_RL``): where it breaks it, the rows are linearised again around the
+   solution and the QP solved again (``n_linearizations`` in all); a stage whose last solution still breaks the
+   exact condition is passed over.
+3. ``"relaxed"``: the same with the plain TTCBF margin ``W(0) = Gamma * dt^3`` (skipped when ``W(sigma_JU) = W(0)``).
 4. ``"soft"``: no input meets every row, so only slow down: ``min 1/2 |u - u_RL|^2 + rho * sum(s)`` with an L1
    slack ``s >= 0`` on every normalised row that braking does not make worse (``A_i0 <= 0``; margin ``W(0)``),
    the acceleration between ``a_min`` and that of ``u_RL`` and the steering fixed: that of ``u_RL`` if it meets
-   the road rows for some such acceleration, else the solution of the hard QP of the road rows alone (the nearest
-   steering, within the lateral-acceleration limits, that keeps the ego on the road; u_RL's if that QP fails).
-   Solved exactly in one variable for ``"fast"`` (:class:`~sb3_usdc.safety.qp.ExactSoftQP`), by the cvxpy problem
-   (Clarabel) for ``"cvxpy"``. The solution is accepted only if its soft objective is no worse than that of the
-   two ends of its acceleration range (a certificate against solvers that report success with a wrong point).
+   the road rows, else the solution of the hard QP of the road rows alone (the nearest steering,
+   within the lateral-acceleration limits, that keeps the ego on the road; u_RL's if that QP fails). Solved exactly
+   in one variable for ``"fast"`` (:class:`~sb3_usdc.safety.qp.ExactSoftQP`), by the cvxpy problem (Clarabel) for
+   ``"cvxpy"``. The solution is accepted only if its soft objective is no worse than that of the two ends of its
+   acceleration range (a certificate against solvers that report success with a wrong point).
 5. ``"emergency"``: full braking ``a_lon = a_min`` with the soft stage's steering. Pure numpy, it cannot fail.
 
 A solution is accepted when its status is ``"optimal"`` or ``"inaccurate"``, it is finite, inside the box (to
-``tol``) and, for the hard stages, violates no row by more than ``tol``.
+``tol``) and, for the hard stages, violates no linear row by more than ``tol`` and no exact row by more than ``tol``
+(normalised by the row's gradient norm). Non-finite rows count as violated.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from sb3_usdc.safety.constraints import ROAD_MODELS, normalize_rows, row_violation, select_pairs, ttcbf_rows
+from sb3_usdc.safety.constraints import ROAD_MODELS, TTCBFRows, normalize_rows, row_violation, select_pairs, ttcbf_rows
 from sb3_usdc.safety.cvxpy_backend import CvxpyQP
 from sb3_usdc.safety.qp import BACKENDS, ExactSoftQP, QPSolution, make_backend
 from sb3_usdc.safety.scene import Scene
@@ -72,33 +76,133 @@ def critic_vote(cvar_rl: np.ndarray, cvar_cbf: np.ndarray, percentile: float) ->
     return share, share > percentile
 
 
-@dataclass
+@dataclass(frozen=True)
 class FilterResult:
     """
     Output of :meth:`SafetyFilter.solve`.
 
     :param action: ``u_CBF`` in physical units ``[a_lon, delta_f]``
     :param stage: ladder stage used (:data:`STAGES`)
+    :param intervened: the returned action differs from the clipped ``u_RL`` (False at ``"none"``, and where the
+        soft or emergency stage could not do better than ``u_RL`` itself)
+    :param meets_rows: the returned action meets every exact row of its stage (``g_i(u) >= W`` within ``tol``,
+        normalised by the row's gradient norm): always at ``"none"``/``"hard"``/``"relaxed"``, rarely below
     :param max_violation: largest violation of the returned ``u`` on the normalised linear rows of its stage
         (margin ``W(sigma_JU)`` for ``"none"``/``"hard"``, ``W(0)`` below), in ``u`` units
     :param ttcbf_residual: ``min_i g_i(u) - W`` of the exact (nonlinear) TTCBF condition at the returned ``u``
-        with that stage's margin (negative: violated); ``inf`` without rows
+        with that stage's margin (negative: violated), m^2; ``inf`` without rows
+    :param linearizations: linearisations of the rows the stage used (0 at ``"none"``: the exact condition held)
     :param solve_time: seconds spent in QP back-ends (all stages and linearisations)
     :param margin: ``W(sigma_JU)`` of the hard stage (m^2)
     :param n_rows: number of constraint rows
     :param min_h: smallest ``h`` over the rows now (negative: already overlapping); ``inf`` without rows
-    :param statuses: raw back-end statuses of every solve, in order
+    :param statuses: raw back-end statuses of every solve, in order, labelled ``stage:status`` (``stage@k`` for the
+        k-th linearisation)
     """
 
     action: np.ndarray
     stage: str
+    intervened: bool
+    meets_rows: bool
     max_violation: float
     ttcbf_residual: float
+    linearizations: int
     solve_time: float
     margin: float
     n_rows: int
     min_h: float
     statuses: list[str]
+
+
+@dataclass(frozen=True)
+class LinearRows:
+    """
+    Linear TTCBF rows (E27) of one linearisation, normalised to unit ``|A_i|``, margin not included:
+    ``g_i(u) >= W`` becomes ``A_i u >= b_i + W / |A_i|``.
+
+    :param matrix: ``A``, shape (k, 2)
+    :param rhs: ``b``, shape (k,)
+    :param norms: ``|A_i|`` before normalisation (1 for rows that do not depend on ``u``), shape (k,)
+    """
+
+    matrix: np.ndarray
+    rhs: np.ndarray
+    norms: np.ndarray
+
+    @classmethod
+    def around(cls, rows: TTCBFRows, nominal: np.ndarray) -> LinearRows:
+        """``rows`` linearised around ``nominal`` (exact there) and normalised."""
+        return cls(*normalize_rows(*rows.linearize(nominal)))
+
+    def bound(self, margin: float) -> np.ndarray:
+        """The normalised right-hand sides for the margin ``W`` (E29-E30): ``b_i + W / |A_i|``."""
+        return self.rhs + margin / self.norms
+
+
+@dataclass(frozen=True)
+class LadderProblem:
+    """
+    One step's data for the infeasibility ladder, in QP units ``u = [a_lon, tan(delta_f)]``.
+
+    :param rows: the exact TTCBF rows (E25, quadratic in ``u`` for offset circles)
+    :param linear: ``rows`` linearised around ``target``
+    :param road: True for road rows, shape (k,)
+    :param low: the QP box with the filter's steering limits (:meth:`SafetyFilter.steering_limits`)
+    :param high: upper end of that box
+    :param target: the clipped ``u_RL``
+    :param w_full: ``W(sigma_JU)``
+    :param w_plain: ``W(0)``
+    """
+
+    rows: TTCBFRows
+    linear: LinearRows
+    road: np.ndarray
+    low: np.ndarray
+    high: np.ndarray
+    target: np.ndarray
+    w_full: float
+    w_plain: float
+
+
+@dataclass(frozen=True)
+class StageOutcome:
+    """
+    The action a ladder stage settled on, with its checks (see :class:`FilterResult` for the fields).
+
+    :param u: the action in QP units
+    :param stage: the stage
+    :param margin: the stage's margin (``W(sigma_JU)`` for ``"none"``/``"hard"``, ``W(0)`` below)
+    :param max_violation: on the stage's last linear rows
+    :param ttcbf_residual: on the exact condition
+    :param meets_rows: every exact row holds within ``tol``
+    :param linearizations: linearisations used
+    """
+
+    u: np.ndarray
+    stage: str
+    margin: float
+    max_violation: float
+    ttcbf_residual: float
+    meets_rows: bool
+    linearizations: int
+
+
+@dataclass
+class SolveLog:
+    """
+    The back-end solves of one filter step.
+
+    :param statuses: ``label:raw status`` of every solve, in order
+    :param solve_time: their total wall-clock time (s)
+    """
+
+    statuses: list[str] = field(default_factory=list)
+    solve_time: float = 0.0
+
+    def record(self, label: str, solution: QPSolution) -> None:
+        """Log one solve."""
+        self.statuses.append(f"{label}:{solution.raw_status}")
+        self.solve_time += solution.solve_time
 
 
 class SafetyFilter:
@@ -115,8 +219,9 @@ class SafetyFilter:
     :param road_model: road rows as ``"half_plane"`` barriers (default) or E24's fixed ``"point"``
         (:func:`~sb3_usdc.safety.constraints.barrier_derivatives`)
     :param backend: hard-QP back-end, ``"fast"`` (exact dual active set, plain Python) or ``"cvxpy"`` (Clarabel)
-    :param n_linearizations: linearisations of the offset-circle rows per step: 1 expands around the clipped
-        ``u_RL``; each further one re-expands around the previous solution and solves again
+    :param n_linearizations: most linearisations of the rows per hard stage: the first around the clipped ``u_RL``,
+        each further one around the previous solution where that breaks the exact TTCBF condition (offset circles);
+        a stage whose last solution still breaks it is passed over (1: no re-linearisation)
     :param soft_penalty: ``rho`` of the soft stage
     :param max_lateral_acceleration: largest lateral acceleration ``v^2 tan(delta) / L`` (m/s^2) of the filter's own
         steering (:meth:`steering_limits`); the steering of ``u_RL`` is always allowed; None: the whole box
@@ -136,7 +241,7 @@ class SafetyFilter:
         constant_velocity: bool = True,
         road_model: str = "half_plane",
         backend: str = "fast",
-        n_linearizations: int = 1,
+        n_linearizations: int = 3,
         soft_penalty: float = 100.0,
         max_lateral_acceleration: float | None = 4.0,
         soft_steering: str = "road",
@@ -224,50 +329,58 @@ class SafetyFilter:
         :param scene: the current scene
         :param u_rl: physical RL action
         :param sigma_ju: joint uncertainty of ``u_RL`` (0 gives the plain TTCBF)
+        :raises ValueError: for a non-finite ``u_rl`` or ``sigma_ju``
         """
-        low, high = self.qp_box(scene)
         u_rl = np.asarray(u_rl, dtype=np.float64)
+        if u_rl.shape != (2,) or not np.all(np.isfinite(u_rl)):
+            raise ValueError(f"SafetyFilter.solve needs a finite physical action [a_lon, delta_f], got {u_rl}")
+        if not np.isfinite(sigma_ju):
+            raise ValueError(f"SafetyFilter.solve needs a finite sigma_ju, got {sigma_ju}")
+        low, high = self.qp_box(scene)
         target = np.clip(np.array([u_rl[0], np.tan(u_rl[1])]), low, high)
         w_full, w_plain = self.margin(scene.dt, sigma_ju), self.margin(scene.dt, 0.0)
         pairs = select_pairs(scene, self.n_obstacles, self.n_boundary, self.constant_velocity, self.road_model)
         if len(pairs) == 0:
-            return FilterResult(self._physical(target), "none", 0.0, float("inf"), 0.0, w_full, 0, float("inf"), [])
+            outcome = StageOutcome(target, "none", w_full, 0.0, float("inf"), True, 0)
+            return self._result(outcome, target, SolveLog(), w_full, 0, float("inf"))
         rows = ttcbf_rows(scene.ego_state, pairs, scene.wheelbase, scene.dt, self.decay)
         min_h = float(np.min(rows.h))
+        values = rows.values(target)
+        if np.all(np.isfinite(values)) and np.min(values) >= w_full:
+            # the exact condition g_i(u_RL) >= W(sigma_JU) holds for every row: no intervention
+            outcome = StageOutcome(target, "none", w_full, 0.0, float(np.min(values)) - w_full, True, 0)
+            return self._result(outcome, target, SolveLog(), w_full, len(pairs), min_h)
         low, high = self.steering_limits(low, high, target, scene.ego_state[2], scene.wheelbase)
-        matrix, rhs = rows.linearize(target)
-        residual = float(np.min(matrix @ target - rhs)) - w_full
-        if residual >= 0.0:
-            # exact check: at the nominal action the linearisation equals g(u), so no row binds
-            return FilterResult(self._physical(target), "none", 0.0, residual, 0.0, w_full, len(pairs), min_h, [])
-        statuses: list[str] = []
-        solve_time = 0.0
-        nominal = target
-        iterates = []
-        for iteration in range(self.n_linearizations):
-            if iteration > 0:
-                matrix, rhs = rows.linearize(nominal)
-            matrix, rhs, norms = normalize_rows(matrix, rhs)
-            u, stage, margin, violation, spent = self._ladder(
-                matrix, rhs, norms, ~pairs.is_obstacle, low, high, target, w_full, w_plain, statuses
-            )
-            solve_time += spent
-            residual = float(np.min(rows.values(u)) - margin)
-            iterates.append((u, stage, margin, violation, residual))
-            if stage not in ("hard", "relaxed") or np.max(np.abs(u - nominal)) <= 1e-9:
-                break
-            nominal = u
-        u, stage, _, violation, residual = self._best_iterate(iterates, target)
-        return FilterResult(self._physical(u), stage, violation, residual, solve_time, w_full, len(pairs), min_h, statuses)
+        problem = LadderProblem(
+            rows=rows,
+            linear=LinearRows.around(rows, target),
+            road=~pairs.is_obstacle,
+            low=low,
+            high=high,
+            target=target,
+            w_full=w_full,
+            w_plain=w_plain,
+        )
+        log = SolveLog()
+        return self._result(self._ladder(problem, log), target, log, w_full, len(pairs), min_h)
 
-    @staticmethod
-    def _best_iterate(iterates: list[tuple[np.ndarray, str, float, float, float]], target: np.ndarray) -> tuple:
-        """Among the linearisation iterates, the nearest to ``target`` that meets the exact TTCBF condition, else
-        the one that violates it least."""
-        valid = [it for it in iterates if it[4] >= -1e-9]
-        if valid:
-            return min(valid, key=lambda it: float(np.sum((it[0] - target) ** 2)))
-        return max(iterates, key=lambda it: it[4])
+    def _result(
+        self, outcome: StageOutcome, target: np.ndarray, log: SolveLog, margin: float, n_rows: int, min_h: float
+    ) -> FilterResult:
+        return FilterResult(
+            action=self._physical(outcome.u),
+            stage=outcome.stage,
+            intervened=not np.array_equal(outcome.u, target),
+            meets_rows=outcome.meets_rows,
+            max_violation=outcome.max_violation,
+            ttcbf_residual=outcome.ttcbf_residual,
+            linearizations=outcome.linearizations,
+            solve_time=log.solve_time,
+            margin=margin,
+            n_rows=n_rows,
+            min_h=min_h,
+            statuses=log.statuses,
+        )
 
     @staticmethod
     def _physical(u: np.ndarray) -> np.ndarray:
@@ -279,56 +392,81 @@ class SafetyFilter:
         in_box = bool(np.all(solution.u >= low - self.tol) and np.all(solution.u <= high + self.tol))
         return in_box and row_violation(matrix, rhs, solution.u) <= self.tol
 
-    def _ladder(
-        self,
-        matrix: np.ndarray,
-        rhs: np.ndarray,
-        norms: np.ndarray,
-        road: np.ndarray,
-        low: np.ndarray,
-        high: np.ndarray,
-        target: np.ndarray,
-        w_full: float,
-        w_plain: float,
-        statuses: list[str],
-    ) -> tuple[np.ndarray, str, float, float, float]:
-        """One pass down the ladder from ``"hard"`` (module docstring). Returns u, stage, margin, violation, time."""
-        spent = 0.0
-        full = rhs + w_full / norms
-        stages = [("hard", w_full, full)]
-        if w_full > w_plain:
-            stages.append(("relaxed", w_plain, rhs + w_plain / norms))
-        for stage, margin, b in stages:
-            solution = self.backend.solve(matrix, b, low, high, target)
-            spent += solution.solve_time
-            statuses.append(f"{stage}:{solution.raw_status}")
-            if self._accept(solution, matrix, b, low, high):
-                u = np.clip(solution.u, low, high)
-                return u, stage, margin, row_violation(matrix, b, u), spent
-        plain = rhs + w_plain / norms
+    def _outcome(
+        self, problem: LadderProblem, u: np.ndarray, stage: str, margin: float, linear: LinearRows, linearizations: int
+    ) -> StageOutcome:
+        """A stage's action ``u`` with its checks on the linear rows ``linear`` and on the exact condition."""
+        gaps = problem.rows.values(u) - margin  # g_i(u) - W (E25 with the margin of E29-E30)
+        normalised = gaps / linear.norms
+        return StageOutcome(
+            u=u,
+            stage=stage,
+            margin=margin,
+            max_violation=row_violation(linear.matrix, linear.bound(margin), u),
+            ttcbf_residual=float(np.min(gaps)),
+            meets_rows=bool(np.all(np.isfinite(normalised)) and np.min(normalised) >= -self.tol),
+            linearizations=linearizations,
+        )
+
+    def _ladder(self, problem: LadderProblem, log: SolveLog) -> StageOutcome:
+        """Down the ladder from ``"hard"`` (module docstring)."""
+        stages = [("hard", problem.w_full)]
+        if problem.w_full > problem.w_plain:
+            stages.append(("relaxed", problem.w_plain))
+        for stage, margin in stages:
+            outcome = self._qp_stage(problem, stage, margin, log)
+            if outcome is not None:
+                return outcome
+        return self._soft_stage(problem, log)
+
+    def _qp_stage(self, problem: LadderProblem, stage: str, margin: float, log: SolveLog) -> StageOutcome | None:
+        """
+        The QP (E28) of a hard stage, re-checked on the exact TTCBF condition ``g_i(u) >= W`` (None: next stage).
+
+        The rows of offset circles are exact only at their nominal action (the clipped ``u_RL`` first): a solution
+        away from it may break the exact, quadratic condition. The rows are then linearised again around that solution
+        (exact there) and the QP solved again, ``n_linearizations`` times in all; the first solution that meets the
+        exact condition is the stage's.
+        """
+        linear = problem.linear
+        for k in range(1, self.n_linearizations + 1):
+            label = stage if k == 1 else f"{stage}@{k}"
+            rhs = linear.bound(margin)
+            solution = self.backend.solve(linear.matrix, rhs, problem.low, problem.high, problem.target)
+            log.record(label, solution)
+            if not self._accept(solution, linear.matrix, rhs, problem.low, problem.high):
+                return None
+            outcome = self._outcome(problem, np.clip(solution.u, problem.low, problem.high), stage, margin, linear, k)
+            if outcome.meets_rows:
+                return outcome
+            log.statuses.append(f"{label}:exact condition violated ({outcome.ttcbf_residual:.3g})")
+            linear = LinearRows.around(problem.rows, outcome.u)
+        return None
+
+    def _soft_stage(self, problem: LadderProblem, log: SolveLog) -> StageOutcome:
+        """The ``"soft"`` stage, or ``"emergency"`` where its solution is not accepted (module docstring)."""
+        linear, target, low = problem.linear, problem.target, problem.low
+        plain = linear.bound(problem.w_plain)
         # no input meets every row: only slow down. The soft problem fixes the steering and trades braking
         # (a_min <= a <= a_RL) against the L1 violation of the rows that braking does not make worse (A_i0 <= 0:
         # obstacles ahead, kerbs). Free steering would buy the obstacle rows' violation back with full lock (their
         # weight grows with v^2) and throw the ego off its path at speed; the rows of a vehicle closing in from behind
         # (up to 9, more than those of the one ahead) would veto the braking or push the ego on into the box: that
         # vehicle has to keep its distance (its rows are still reported in max_violation). The steering is that of
-        # u_RL, or, where u_RL's steering breaks a road row, the nearest steering (within the lateral-acceleration
-        # limits) that meets every road row with some a in [a_min, a_RL]: braking with the wheels turned towards the
-        # kerb would leave the road.
-        steering = self._road_steering(matrix[road], plain[road], low, high, target, statuses)
-        spent += steering.solve_time
-        soft_low = np.array([low[0], steering.u[1]]) if steering.u is not None else np.array([low[0], target[1]])
-        soft_high = np.array([target[0], soft_low[1]])
-        ahead = matrix[:, 0] <= 0.0
-        soft_matrix, soft_rhs = matrix[ahead], plain[ahead]
+        # u_RL, or, where u_RL breaks a road row, the nearest steering (within the lateral-acceleration limits) that
+        # meets every road row with some a in [a_min, a_RL]: braking with the wheels turned towards the kerb would
+        # leave the road.
+        steering = self._road_steering(problem, plain, log)
+        soft_low, soft_high = np.array([low[0], steering]), np.array([target[0], steering])
+        ahead = linear.matrix[:, 0] <= 0.0
+        soft_matrix, soft_rhs = linear.matrix[ahead], plain[ahead]
         # rows violated (or satisfied) everywhere in that box only add a constant to the soft objective beyond these
         # bounds: clipping b there leaves the optimum unchanged and keeps the solver's data well scaled
         reach_low = np.sum(np.minimum(soft_matrix * soft_low, soft_matrix * soft_high), axis=1)
         reach_high = np.sum(np.maximum(soft_matrix * soft_low, soft_matrix * soft_high), axis=1)
         clipped = np.clip(soft_rhs, reach_low - 1.0, reach_high + 1.0)
         solution = self.soft_backend.solve_soft(soft_matrix, clipped, soft_low, soft_high, target)
-        spent += solution.solve_time
-        statuses.append(f"soft:{solution.raw_status}")
+        log.record("soft", solution)
         emergency = self.emergency_action(low, soft_high)
         if self._accept(solution, np.zeros((0, 2)), np.zeros(0), soft_low, soft_high):
             u = np.clip(solution.u, soft_low, soft_high)
@@ -338,29 +476,28 @@ class SafetyFilter:
             )
             best_known = min(at_rl, at_emergency)
             if at_u <= best_known + 1e-6 * (1.0 + abs(best_known)):
-                return u, "soft", w_plain, row_violation(matrix, plain, u), spent
-            statuses.append("soft:rejected")
-        return emergency, "emergency", w_plain, row_violation(matrix, plain, emergency), spent
+                return self._outcome(problem, u, "soft", problem.w_plain, linear, 1)
+            log.statuses.append("soft:rejected")
+        return self._outcome(problem, emergency, "emergency", problem.w_plain, linear, 1)
 
-    def _road_steering(
-        self, matrix: np.ndarray, rhs: np.ndarray, low: np.ndarray, high: np.ndarray, target: np.ndarray, statuses: list[str]
-    ) -> QPSolution:
+    def _road_steering(self, problem: LadderProblem, plain: np.ndarray, log: SolveLog) -> float:
         """
-        The soft stage's steering: ``u_RL``'s where it meets the road rows for some ``a`` in ``[a_min, a_RL]``, else
-        the hard QP (E28) of the road rows alone over ``[a_min, a_RL] x`` the steering box (``u`` None where there are
-        no road rows or that QP has no accepted solution: the soft stage then keeps ``u_RL``'s steering).
+        ``tan(delta_f)`` of the soft and emergency stages: that of the hard QP (E28) of the road rows alone (margin
+        ``W(0)``) over ``[a_min, a_RL] x`` the steering box from the clipped ``u_RL`` (so u_RL's where it meets them),
+        u_RL's where there are none or that QP has no accepted solution.
 
-        :param matrix: the normalised road rows
-        :param rhs: their right-hand sides (margin ``W(0)``)
+        :param plain: the normalised right-hand sides of every row with the margin ``W(0)``
         """
-        if self.soft_steering == "rl" or len(rhs) == 0:
-            return QPSolution(None, "optimal", 0.0, "u_RL's steering")
-        road_low, road_high = low, np.array([target[0], high[1]])
-        solution = self.backend.solve(matrix, rhs, road_low, road_high, target)
-        statuses.append(f"road:{solution.raw_status}")
-        if not self._accept(solution, matrix, rhs, road_low, road_high):
-            return QPSolution(None, solution.status, solution.solve_time, solution.raw_status)
-        return solution
+        target = problem.target
+        if self.soft_steering == "rl" or not np.any(problem.road):
+            return float(target[1])
+        matrix, rhs = problem.linear.matrix[problem.road], plain[problem.road]
+        road_high = np.array([target[0], problem.high[1]])
+        solution = self.backend.solve(matrix, rhs, problem.low, road_high, target)
+        log.record("road", solution)
+        if not self._accept(solution, matrix, rhs, problem.low, road_high):
+            return float(target[1])
+        return float(solution.u[1])
 
     def _soft_objective(self, matrix: np.ndarray, rhs: np.ndarray, target: np.ndarray, points: np.ndarray) -> np.ndarray:
         """
