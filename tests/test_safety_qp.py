@@ -12,6 +12,7 @@ from sb3_usdc.safety.cvxpy_backend import CvxpyQP
 from sb3_usdc.safety.filter import LadderProblem, LinearRows, SafetyFilter, SolveLog, StageOutcome
 from sb3_usdc.safety.qp import FEASIBILITY_TOL, ExactQP, ExactSoftQP, QPSolution, make_backend
 from sb3_usdc.safety.scene import Scene
+from sb3_usdc.safety.synthetic import random_scenes
 
 LOW = np.array([-5.0, -1.0])
 HIGH = np.array([3.0, 1.0])
@@ -484,6 +485,28 @@ def test_exact_soft_stage_agrees_with_cvxpy_on_random_problems():
         np.testing.assert_allclose(a.u, b.u, atol=1e-5)
     with pytest.raises(ValueError, match="fixed steering"):
         fast.solve_soft(matrix, rhs, LOW, HIGH, u_ref)
+
+
+def test_backends_agree_on_fuzzed_filter_steps():
+    """
+    Whole filter steps on random scenes and actions: both back-ends take the same stage, flags and action (to 1e-5).
+
+    They used to disagree on ~20 % of the soft steps by 1e-5 in the steering and up to 2e-3 in the acceleration:
+    where u_RL met the road rows, the road QP's optimum was u_RL itself, a corner of its box with no active
+    multiplier, which Clarabel returns only to about the square root of its tolerance, from inside; the soft stage
+    then moved the kinks ``c_i / A_i0`` of rows with a small acceleration weight by that error over ``|A_i0|``. The
+    road QP is now skipped there, and a soft optimum at an end of its range is that end exactly.
+    """
+    rng = np.random.default_rng(0)
+    fast, reference = SafetyFilter(), SafetyFilter(backend="cvxpy")
+    stages: dict[str, int] = {}
+    for scene in random_scenes(300, seed=1):
+        u_rl = np.array([rng.uniform(-5.0, 3.0), rng.uniform(-0.7, 0.7)])
+        a, b = fast.solve(scene, u_rl), reference.solve(scene, u_rl)
+        assert (a.stage, a.intervened, a.meets_rows) == (b.stage, b.intervened, b.meets_rows), (a, b)
+        np.testing.assert_allclose(a.action, b.action, atol=1e-5)
+        stages[a.stage] = stages.get(a.stage, 0) + 1
+    assert stages["soft"] > 100 and stages["hard"] > 30 and stages["none"] > 30, stages
 
 
 def test_filter_rejects_bad_configuration():

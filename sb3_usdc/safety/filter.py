@@ -15,12 +15,15 @@ returned because a solve failed):
 3. ``"relaxed"``: the same with the plain TTCBF margin ``W(0) = Gamma * dt^3`` (skipped when ``W(sigma_JU) = W(0)``).
 4. ``"soft"``: no input meets every row, so only slow down: ``min 1/2 |u - u_RL|^2 + rho * sum(s)`` with an L1
    slack ``s >= 0`` on every normalised row that braking does not make worse (``A_i0 <= 0``; margin ``W(0)``),
-   the acceleration between ``a_min`` and that of ``u_RL`` and the steering fixed: that of ``u_RL`` if it meets
-   the road rows, else the solution of the hard QP of the road rows alone (the nearest steering,
+   the acceleration between ``a_min`` and that of ``u_RL`` and the steering fixed: that of ``u_RL`` if the clipped
+   ``u_RL`` meets the road rows, else the solution of the hard QP of the road rows alone (the nearest steering,
    within the lateral-acceleration limits, that keeps the ego on the road; u_RL's if that QP fails). Solved exactly
    in one variable for ``"fast"`` (:class:`~sb3_usdc.safety.qp.ExactSoftQP`), by the cvxpy problem (Clarabel) for
    ``"cvxpy"``. The solution is accepted only if its soft objective is no worse than that of the two ends of its
-   acceleration range (a certificate against solvers that report success with a wrong point).
+   acceleration range (a certificate against solvers that report success with a wrong point), and replaced by an
+   end of that range where the end is no worse. Where that end is ``u_RL`` itself (the violated rows are ones braking
+   makes worse or cannot change, or ``u_RL`` already brakes fully), ``u_RL`` is returned as it is:
+   ``intervened=False``, ``meets_rows=False``.
 5. ``"emergency"``: full braking ``a_lon = a_min`` with the soft stage's steering. Pure numpy, it cannot fail.
 
 A solution is accepted when its status is ``"optimal"`` or ``"inaccurate"``, it is finite, inside the box (to
@@ -36,7 +39,7 @@ import numpy as np
 
 from sb3_usdc.safety.constraints import ROAD_MODELS, TTCBFRows, normalize_rows, row_violation, select_pairs, ttcbf_rows
 from sb3_usdc.safety.cvxpy_backend import CvxpyQP
-from sb3_usdc.safety.qp import BACKENDS, ExactSoftQP, QPSolution, make_backend
+from sb3_usdc.safety.qp import BACKENDS, FEASIBILITY_TOL, ExactSoftQP, QPSolution, make_backend
 from sb3_usdc.safety.scene import Scene
 
 MARGIN_FORMS = ("multiplicative", "additive")
@@ -476,15 +479,26 @@ class SafetyFilter:
             )
             best_known = min(at_rl, at_emergency)
             if at_u <= best_known + 1e-6 * (1.0 + abs(best_known)):
+                # an optimum at an end of the range comes from an interior-point solver only to its tolerance, from
+                # inside: the end itself where it is no worse. At a_RL with u_RL's steering that is u_RL as it is:
+                # nothing braking-only does better (the violated rows are ones braking makes worse or cannot change)
+                if at_rl <= at_u:
+                    u = soft_high
+                elif at_emergency <= at_u:
+                    u = emergency
                 return self._outcome(problem, u, "soft", problem.w_plain, linear, 1)
             log.statuses.append("soft:rejected")
         return self._outcome(problem, emergency, "emergency", problem.w_plain, linear, 1)
 
     def _road_steering(self, problem: LadderProblem, plain: np.ndarray, log: SolveLog) -> float:
         """
-        ``tan(delta_f)`` of the soft and emergency stages: that of the hard QP (E28) of the road rows alone (margin
-        ``W(0)``) over ``[a_min, a_RL] x`` the steering box from the clipped ``u_RL`` (so u_RL's where it meets them),
-        u_RL's where there are none or that QP has no accepted solution.
+        ``tan(delta_f)`` of the soft and emergency stages: ``u_RL``'s where the clipped ``u_RL`` meets the road rows
+        (margin ``W(0)``), else that of the hard QP (E28) of the road rows alone over ``[a_min, a_RL] x`` the
+        steering box (u_RL's again where that QP has no accepted solution).
+
+        The first case needs no solve: the QP's optimum is ``u_RL`` itself, a corner of its box with no active
+        multiplier, which an interior-point solver (Clarabel, back-end ``"cvxpy"``) returns only to about the square
+        root of its tolerance (1e-5 at its defaults), from inside the box.
 
         :param plain: the normalised right-hand sides of every row with the margin ``W(0)``
         """
@@ -492,6 +506,8 @@ class SafetyFilter:
         if self.soft_steering == "rl" or not np.any(problem.road):
             return float(target[1])
         matrix, rhs = problem.linear.matrix[problem.road], plain[problem.road]
+        if row_violation(matrix, rhs, target) <= FEASIBILITY_TOL:
+            return float(target[1])
         road_high = np.array([target[0], problem.high[1]])
         solution = self.backend.solve(matrix, rhs, problem.low, road_high, target)
         log.record("road", solution)
