@@ -1,12 +1,15 @@
 """Robustness of the safety filter: scene validation, non-finite rows and actions, and honest step reports."""
 
+from dataclasses import fields
+
 import numpy as np
 import pytest
 
-from sb3_usdc.safety import SafetyFilter
+from sb3_usdc.safety import HOCBFSafetyFilter, SafetyFilter
 from sb3_usdc.safety.constraints import row_violation, select_pairs, ttcbf_rows
 from sb3_usdc.safety.scene import Scene
 from sb3_usdc.safety.synthetic import SyntheticSceneEnv
+from sb3_usdc.safety.wrapper import EXECUTED, SafetyReport
 
 VALID = dict(
     ego_state=np.array([0.0, 0.0, 8.0, 0.0]),
@@ -59,12 +62,81 @@ def test_non_finite_rows_count_as_violated():
     assert row_violation(np.zeros((0, 2)), np.zeros(0), u) == 0.0
 
 
+# --- non-finite actions --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("mode", ["usdc", "direct", "off"])
+@pytest.mark.parametrize("backend", ["fast", "cvxpy"])
+@pytest.mark.parametrize("bad", [[np.nan, 0.0], [0.5, np.nan], [np.inf, 0.0], [0.0, -np.inf]])
+def test_non_finite_actions_are_rejected_in_every_mode(mode, backend, bad):
+    # no estimator in mode usdc: the action is checked first
+    env = HOCBFSafetyFilter(SyntheticSceneEnv(vehicles=((15.0, 0.0, 0.0, 0.0),), dt=0.1), mode=mode, backend=backend)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="non-finite action"):
+        env.step(np.array(bad, dtype=np.float32))
+
+
 def test_safety_filter_rejects_non_finite_inputs():
     flt, scene = SafetyFilter(), SyntheticSceneEnv(vehicles=((15.0, 0.0, 0.0, 0.0),), dt=0.1).scene()
     with pytest.raises(ValueError, match="finite physical action"):
         flt.solve(scene, np.array([np.nan, 0.0]))
     with pytest.raises(ValueError, match="finite sigma_ju"):
         flt.solve(scene, np.array([1.0, 0.0]), sigma_ju=float("nan"))
+
+
+# --- what info["safety"]["executed"] says ------------------------------------------------------------------------
+
+
+def filtered_step(env: SyntheticSceneEnv, action: list[float], backend: str = "fast") -> dict:
+    wrapper = HOCBFSafetyFilter(env, mode="direct", backend=backend)
+    wrapper.reset(seed=0)
+    return wrapper.step(np.array(action, dtype=np.float32))[4]["safety"]
+
+
+@pytest.mark.parametrize("backend", ["fast", "cvxpy"])
+@pytest.mark.parametrize(
+    "env, action",
+    [
+        # at rest 2 m from a kerb: h = 2^2 - 1.1^2 = 2.79 < W(0) / lambda = 4 m^2 at 5 Hz, and at rest neither input
+        # changes the rows (rows braking cannot change)
+        (dict(ego_state=(0.0, 0.0, 0.0, 0.0), vehicles=np.zeros((0, 4)), kerb_y=2.0, dt=0.2), [1.0, 0.0]),
+        # a car stopped 9 m ahead at 8 m/s, u_RL already brakes fully
+        (dict(ego_state=(0.0, 0.0, 8.0, 0.0), vehicles=((9.0, 0.0, 0.0, 0.0),), dt=0.1), [-1.0, 0.0]),
+        # a car closing in from behind at 15 m/s: only rows that braking makes worse are violated
+        (dict(ego_state=(0.0, 0.0, 2.0, 0.0), vehicles=((-8.0, 0.0, 0.0, 15.0),), dt=0.1), [0.0, 0.0]),
+    ],
+)
+def test_soft_stage_that_cannot_improve_on_u_rl_reports_it_as_unsafe(backend, env, action):
+    """The braking-only soft stage has nothing better than u_RL: u_RL goes through as it is, labelled rl-unsafe."""
+    report = filtered_step(SyntheticSceneEnv(**env), action, backend)
+    assert report["stage"] == "soft" and report["executed"] == "rl-unsafe" and not report["intervened"]
+    np.testing.assert_array_equal(report["executed_action"], np.array(action, dtype=np.float32))
+    np.testing.assert_array_equal(report["cbf_action"], report["rl_action"])
+    assert report["max_violation"] > 0.0 and report["ttcbf_residual"] < 0.0
+
+
+def test_soft_stage_that_brakes_is_labelled_cbf_unsafe_and_hard_stage_cbf():
+    soft = filtered_step(
+        SyntheticSceneEnv(ego_state=(0.0, 0.0, 8.0, 0.0), vehicles=((9.0, 0.0, 0.0, 0.0),), dt=0.1), [1.0, 0.0]
+    )
+    assert soft["stage"] == "soft" and soft["executed"] == "cbf-unsafe" and soft["intervened"]
+    assert soft["executed_action"][0] == -1.0 and soft["max_violation"] > 0.0
+    hard = filtered_step(
+        SyntheticSceneEnv(ego_state=(0.0, 0.0, 8.0, 0.0), vehicles=((20.0, 0.0, 0.0, 0.0),), dt=0.1), [1.0, 0.0]
+    )
+    assert hard["stage"] == "hard" and hard["executed"] == "cbf" and hard["intervened"]
+    assert hard["max_violation"] <= 1e-6 and hard["ttcbf_residual"] >= -1e-6
+    free = filtered_step(SyntheticSceneEnv(ego_state=(0.0, 0.0, 8.0, 0.0), vehicles=((200.0, 50.0, 0.0, 0.0),)), [1.0, 0.0])
+    assert free["stage"] == "none" and free["executed"] == "rl" and not free["intervened"]
+
+
+def test_report_is_a_typed_record():
+    env = HOCBFSafetyFilter(SyntheticSceneEnv(vehicles=((15.0, 0.0, 0.0, 0.0),), dt=0.1), mode="direct")
+    env.reset(seed=0)
+    info = env.step(np.array([1.0, 0.0], dtype=np.float32))[4]
+    assert isinstance(env.last_report, SafetyReport)
+    assert info["safety"].keys() == {f.name for f in fields(SafetyReport)}
+    assert info["safety"]["executed"] == env.last_report.executed and info["safety"]["executed"] in EXECUTED
 
 
 # --- the exact TTCBF condition of offset circles -------------------------------------------------------------------

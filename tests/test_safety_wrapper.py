@@ -13,12 +13,14 @@ from sb3_usdc.common.uncertainty import UncertaintyEstimate
 from sb3_usdc.safety import HOCBFSafetyFilter, SafetyFilterCallback, attach_model, critic_vote, find_safety_filter
 from sb3_usdc.safety.filter import uncertainty_margin
 from sb3_usdc.safety.synthetic import SyntheticSceneEnv
+from sb3_usdc.safety.wrapper import EXECUTED
 from sb3_usdc.usdc import USDC
 
 FULL_THROTTLE = np.array([1.0, 0.0], dtype=np.float32)
 REPORT_KEYS = {
     "mode", "stage", "executed", "executed_action", "rl_action", "cbf_action", "intervened", "max_violation",
-    "ttcbf_residual", "min_h", "n_rows", "solve_time", "filter_time", "margin", "sigma_ju", "p", "vote_share",
+    "ttcbf_residual", "linearizations", "min_h", "n_rows", "solve_time", "filter_time", "margin", "sigma_ju", "p",
+    "vote_share",
 }  # fmt: skip
 
 
@@ -122,7 +124,8 @@ def test_mode_direct_always_filters_with_the_plain_margin():
     _, _, _, _, info = env.step(FULL_THROTTLE)
     report = info["safety"]
     assert set(report) == REPORT_KEYS
-    assert report["intervened"] and report["executed"] == "cbf" and report["stage"] in ("hard", "soft")
+    assert report["intervened"] and report["stage"] in ("hard", "soft")
+    assert report["executed"] == {"hard": "cbf", "soft": "cbf-unsafe"}[report["stage"]]
     assert report["executed_action"][0] < 1.0 and report["executed_action"].dtype == np.float32
     np.testing.assert_array_equal(report["executed_action"], report["cbf_action"])
     assert report["margin"] == pytest.approx(50.0 * 0.1**3) and np.isnan(report["vote_share"])
@@ -136,7 +139,7 @@ def test_mode_direct_always_filters_with_the_plain_margin():
 
 
 @pytest.mark.parametrize(
-    "cvar_rl, percentile, executed", [([3, 3, 1], 0.5, "rl"), ([3, 1, 1], 0.5, "cbf"), ([3, 3, 3], 1.0, "cbf")]
+    "cvar_rl, percentile, executed", [([3, 3, 1], 0.5, "rl-unsafe"), ([3, 1, 1], 0.5, "cbf"), ([3, 3, 3], 1.0, "cbf")]
 )
 def test_mode_usdc_votes_between_rl_and_cbf(cvar_rl, percentile, executed):
     estimator = FakeEstimator(FULL_THROTTLE, cvar_rl, [2, 2, 2], sigma_ju=4.0, percentile=percentile)
@@ -148,7 +151,8 @@ def test_mode_usdc_votes_between_rl_and_cbf(cvar_rl, percentile, executed):
     assert report["vote_share"] == pytest.approx(np.mean(np.array(cvar_rl) >= 2))
     assert report["p"] == percentile and report["sigma_ju"] == 4.0
     assert report["margin"] == pytest.approx(uncertainty_margin(50.0, 0.1, 4.0))
-    expected = FULL_THROTTLE if executed == "rl" else report["cbf_action"]
+    # the vote's u_RL broke the hard rows (that is why the filter intervened): "rl-unsafe"
+    expected = FULL_THROTTLE if executed == "rl-unsafe" else report["cbf_action"]
     np.testing.assert_array_equal(report["executed_action"], expected)
     assert len(estimator.calls) == 2
     np.testing.assert_allclose(estimator.calls[1][0], report["cbf_action"])
@@ -213,7 +217,7 @@ def test_callback_shares_the_live_estimator_with_dummy_vec_env():
     # after learn(): the wrappers report the executed (filtered or voted) action for the replay buffer
     venv.reset()
     _, _, _, infos = venv.step(np.stack([FULL_THROTTLE, FULL_THROTTLE]))
-    assert all(np.isfinite(info["safety"]["sigma_ju"]) and info["safety"]["executed"] in ("rl", "cbf") for info in infos)
+    assert all(np.isfinite(info["safety"]["sigma_ju"]) and info["safety"]["executed"] in EXECUTED for info in infos)
 
 
 def test_callback_sends_copies_to_subproc_vec_env_and_attach_model():
@@ -377,9 +381,9 @@ def test_vote_never_lets_u_rl_through_an_infeasible_qp():
         report = info["safety"]
         seen.add(report["stage"])
         if report["stage"] in ("soft", "emergency"):
-            assert report["executed"] == "cbf" and np.isnan(report["vote_share"])
+            assert report["executed"] == "cbf-unsafe" and np.isnan(report["vote_share"])
         elif report["stage"] in ("hard", "relaxed"):
-            assert report["executed"] == "rl"
+            assert report["executed"] == "rl-unsafe" and report["vote_share"] == 1.0
         if terminated or truncated:
             break
     assert seen & {"soft", "emergency"}, seen

@@ -6,6 +6,7 @@ import time
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import asdict, dataclass
 from typing import Any, Protocol
 
 import gymnasium as gym
@@ -28,6 +29,9 @@ class Estimator(Protocol):
 # critics vote for u_RL
 VOTING_STAGES = ("hard", "relaxed")
 
+# labels of info["safety"]["executed"]: whose action was executed, and "-unsafe" where it breaks a row of the filter
+EXECUTED = ("rl", "cbf", "rl-unsafe", "cbf-unsafe")
+
 # Estimator for filters that were given none, set only by an explicit set_process_default_estimator() call (e.g.
 # sb3_usdc.zoo.ZooUSDC.load for rl-zoo3's enjoy, or SafetyFilterCallback(process_default=True)); filters that use
 # it warn once.
@@ -42,6 +46,54 @@ def set_process_default_estimator(estimator: Estimator | None) -> None:
     that falls back on this default warns once.
     """
     _PROCESS_DEFAULT["estimator"] = estimator
+
+
+@dataclass
+class SafetyReport:
+    """
+    One filter step, as ``info["safety"]`` (``dataclasses.asdict``): see ``docs/safety_filter.md``.
+
+    :param mode: the wrapper's mode
+    :param stage: ladder stage (:data:`~sb3_usdc.safety.filter.STAGES`), or ``"off"``
+    :param executed: one of :data:`EXECUTED`: ``"rl"`` (``u_RL``, which meets every row; in mode ``"off"``
+        unchecked), ``"cbf"`` (``u_CBF``, which differs from ``u_RL`` and meets every row of its stage on the exact
+        condition), ``"rl-unsafe"`` (``u_RL`` although it breaks a row: chosen by the vote, or the soft/emergency
+        stage could not do better), ``"cbf-unsafe"`` (``u_CBF`` that still breaks a row: soft/emergency stages)
+    :param executed_action: the normalised action sent to the environment (store it in the replay buffer)
+    :param rl_action: ``u_RL``, normalised and clipped to [-1, 1]
+    :param cbf_action: ``u_CBF``, normalised (``u_RL`` itself where the filter did not change it)
+    :param intervened: the filter changed the action (``u_CBF != u_RL``)
+    :param max_violation: largest normalised linear-row violation of ``u_CBF`` for its stage's margin
+    :param ttcbf_residual: ``min_i g_i(u_CBF) - W`` on the exact (nonlinear) TTCBF condition (m^2, negative: violated)
+    :param linearizations: linearisations of the rows used by the stage (0: none needed)
+    :param min_h: smallest ``h`` over the rows now
+    :param n_rows: rows used
+    :param solve_time: seconds in QP back-ends
+    :param filter_time: seconds for the whole filter step (rows + QP + vote)
+    :param margin: ``W(sigma_JU)``
+    :param sigma_ju: joint uncertainty of ``u_RL`` (mode ``"usdc"``; NaN otherwise)
+    :param p: its percentile in the running buffer (mode ``"usdc"``; NaN otherwise)
+    :param vote_share: share of critics for ``u_RL`` (E31; NaN where no vote was held)
+    """
+
+    mode: str
+    stage: str
+    executed: str
+    executed_action: np.ndarray
+    rl_action: np.ndarray
+    cbf_action: np.ndarray
+    intervened: bool
+    max_violation: float
+    ttcbf_residual: float
+    linearizations: int
+    min_h: float
+    n_rows: int
+    solve_time: float
+    filter_time: float
+    margin: float
+    sigma_ju: float
+    p: float
+    vote_share: float
 
 
 @contextmanager
@@ -84,11 +136,11 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
     * ``"direct"``: always ``u_CBF`` with the plain margin ``W(0) = Gamma * dt^3`` (the paper's Dir-CBF baseline).
     * ``"off"``: ``u_RL`` unchanged (the report is still written).
 
-    Every step adds ``info["safety"]`` with ``executed_action`` (the normalised action sent to the environment:
-    store it in the replay buffer), ``executed`` (``"rl"`` or ``"cbf"``), ``rl_action``, ``cbf_action``,
-    ``intervened`` (``u_CBF != u_RL``), ``stage`` (ladder stage, see :mod:`sb3_usdc.safety.filter`, or ``"off"``),
-    ``max_violation``, ``ttcbf_residual``, ``min_h``, ``n_rows``, ``solve_time`` (QP seconds), ``filter_time``
-    (rows + QP + vote seconds), ``margin``, ``sigma_ju``, ``p`` and ``vote_share`` (NaN where not computed).
+    Every step adds ``info["safety"]``, a :class:`SafetyReport` as a dict (the record itself is
+    :attr:`last_report`): ``executed_action`` (the normalised action sent to the environment: store it in the
+    replay buffer), ``executed`` (:data:`EXECUTED`), ``rl_action``, ``cbf_action``, ``intervened``, ``stage``,
+    ``max_violation``, ``ttcbf_residual``, ``linearizations``, ``min_h``, ``n_rows``, ``solve_time``, ``filter_time``,
+    ``margin``, ``sigma_ju``, ``p`` and ``vote_share``. A non-finite action raises ``ValueError`` in every mode.
 
     The environment must offer ``env.unwrapped.scene()`` returning a :class:`~sb3_usdc.safety.scene.Scene`.
     The cvxpy problems are built lazily in the process that steps the environment and are never pickled.
@@ -117,7 +169,7 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
         self.estimator = estimator
         self.safety_filter = SafetyFilter(**filter_kwargs)
         self._last_obs: Any = None
-        self._report: dict[str, Any] = {}
+        self.last_report: SafetyReport | None = None
         self._warned_default = False
 
     def set_safety_estimator(self, estimator: Estimator | None) -> None:
@@ -133,58 +185,61 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
         obs, reward, terminated, truncated, info = self.env.step(self.action(action))
         self._last_obs = obs
         info = dict(info)
-        info["safety"] = self._report
+        info["safety"] = asdict(self.last_report)
         return obs, reward, terminated, truncated, info
 
     def action(self, action: np.ndarray) -> np.ndarray:
-        """The executed normalised action for ``u_RL = action`` (also fills the step report)."""
+        """
+        The executed normalised action for ``u_RL = action`` (also fills :attr:`last_report`).
+
+        :raises ValueError: for a non-finite action (in every mode)
+        """
         start = time.perf_counter()
-        u_rl = np.clip(np.asarray(action, dtype=np.float64).reshape(2), -1.0, 1.0)
+        raw = np.asarray(action, dtype=np.float64).reshape(2)
+        if not np.all(np.isfinite(raw)):
+            raise ValueError(
+                f"HOCBFSafetyFilter got a non-finite action {raw}: the policy's output is NaN or inf (diverged "
+                "training?); the filter needs a finite u_RL"
+            )
+        u_rl = np.clip(raw, -1.0, 1.0)
         nan = float("nan")
-        report: dict[str, Any] = {
-            "mode": self.mode,
-            "rl_action": u_rl.astype(np.float32),
-            "sigma_ju": nan,
-            "p": nan,
-            "vote_share": nan,
-        }
         if self.mode == "off":
-            report.update(
-                stage="off", executed="rl", cbf_action=u_rl.astype(np.float32), intervened=False, max_violation=nan,
-                ttcbf_residual=nan, min_h=nan, n_rows=0, solve_time=0.0, margin=nan,
+            return self._finish(
+                start, u_rl, mode=self.mode, stage="off", executed="rl", rl_action=u_rl, cbf_action=u_rl,
+                intervened=False, max_violation=nan, ttcbf_residual=nan, linearizations=0, min_h=nan, n_rows=0,
+                solve_time=0.0, margin=nan, sigma_ju=nan, p=nan, vote_share=nan,
             )  # fmt: skip
-            return self._finish(report, u_rl, start)
 
         cvar_rl = None
-        sigma_ju = 0.0
+        sigma_ju, percentile = 0.0, nan
         if self.mode == "usdc":
             estimator = self._estimator()
             with one_torch_thread():
                 estimate = estimator.evaluate(self._last_obs, u_rl[None].astype(np.float32))
-            sigma_ju = float(estimate.sigma_ju[0])
+            sigma_ju, percentile = float(estimate.sigma_ju[0]), float(estimate.ju_percentile[0])
             cvar_rl = np.asarray(estimate.cvar[0])
-            report.update(sigma_ju=sigma_ju, p=float(estimate.ju_percentile[0]))
 
         scene = self.env.unwrapped.scene()
         result = self.safety_filter.solve(scene, scene.to_physical(u_rl), sigma_ju)
-        u_cbf = np.clip(scene.to_normalized(result.action), -1.0, 1.0)
-        intervened = result.stage != "none"
-        report.update(
-            stage=result.stage, cbf_action=u_cbf.astype(np.float32), intervened=intervened,
-            max_violation=result.max_violation, ttcbf_residual=result.ttcbf_residual, min_h=result.min_h,
-            n_rows=result.n_rows, solve_time=result.solve_time, margin=result.margin,
-        )  # fmt: skip
-        executed = u_cbf if intervened else u_rl
+        u_cbf = np.clip(scene.to_normalized(result.action), -1.0, 1.0) if result.intervened else u_rl
+        owner = "cbf" if result.intervened else "rl"  # without an intervention u_cbf is u_RL itself
+        executed, label = u_cbf, owner if result.meets_rows else f"{owner}-unsafe"
+        vote_share = nan
         # the vote (E31) chooses between u_RL and a u_CBF that satisfies the hard rows; when the QP had to leave them
         # (soft / emergency stages) the filtered action is executed: an infeasible QP never lets u_RL through
-        if cvar_rl is not None and result.stage in VOTING_STAGES:
+        if cvar_rl is not None and result.intervened and result.stage in VOTING_STAGES:
             with one_torch_thread():
                 estimate_cbf = estimator.evaluate(self._last_obs, u_cbf[None].astype(np.float32))
-            share, use_rl = critic_vote(cvar_rl, np.asarray(estimate_cbf.cvar[0]), report["p"])
-            report["vote_share"] = share
-            executed = u_rl if use_rl else u_cbf
-        report["executed"] = "rl" if executed is u_rl else "cbf"
-        return self._finish(report, executed, start)
+            vote_share, use_rl = critic_vote(cvar_rl, np.asarray(estimate_cbf.cvar[0]), percentile)
+            if use_rl:  # u_RL broke the stage's rows (else no intervention): executed on the critics' word
+                executed, label = u_rl, "rl-unsafe"
+        return self._finish(
+            start, executed, mode=self.mode, stage=result.stage, executed=label, rl_action=u_rl, cbf_action=u_cbf,
+            intervened=result.intervened, max_violation=result.max_violation, ttcbf_residual=result.ttcbf_residual,
+            linearizations=result.linearizations, min_h=result.min_h, n_rows=result.n_rows,
+            solve_time=result.solve_time, margin=result.margin, sigma_ju=sigma_ju if cvar_rl is not None else nan,
+            p=percentile, vote_share=vote_share,
+        )  # fmt: skip
 
     def _estimator(self) -> Estimator:
         """This filter's estimator, else the process default (with a warning, once), else ``RuntimeError``."""
@@ -206,9 +261,9 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
             self._warned_default = True
         return default
 
-    def _finish(self, report: dict[str, Any], executed: np.ndarray, start: float) -> np.ndarray:
-        out = executed.astype(self.action_space.dtype)
-        report["executed_action"] = out.copy()
-        report["filter_time"] = time.perf_counter() - start
-        self._report = report
+    def _finish(self, start: float, action: np.ndarray, **report: Any) -> np.ndarray:
+        out = action.astype(self.action_space.dtype)
+        for key in ("rl_action", "cbf_action"):
+            report[key] = report[key].astype(np.float32)
+        self.last_report = SafetyReport(executed_action=out.copy(), filter_time=time.perf_counter() - start, **report)
         return out
