@@ -22,6 +22,7 @@ Conventions (SI units, world frame, angles in radians):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -65,7 +66,7 @@ class Scene:
             value = np.asarray(getattr(self, name), dtype=np.float64)
             if value.ndim != len(shape) or any(s is not None and s != v for s, v in zip(shape, value.shape, strict=True)):
                 raise ValueError(f"Scene.{name} must have shape {shape} (None = any), got {value.shape}")
-            if not np.all(np.isfinite(value)):
+            if not math.isfinite(value.sum()):  # NaN or inf anywhere (or a sum beyond 1e308); ~1 us, np.isfinite ~2
                 raise ValueError(f"Scene.{name} must be finite, got {value}")
             object.__setattr__(self, name, value)
 
@@ -83,16 +84,16 @@ class Scene:
                 "Scene.obstacle_centers, obstacle_radii and obstacle_velocities must have the same length, "
                 f"got {n_obstacles}, {len(self.obstacle_radii)}, {len(self.obstacle_velocities)}"
             )
-        if not all(np.isfinite(value) and value > 0 for value in (self.wheelbase, self.ego_radius, self.dt)):
+        if not all(math.isfinite(value) and value > 0 for value in (self.wheelbase, self.ego_radius, self.dt)):
             raise ValueError(
                 "Scene.wheelbase, ego_radius and dt must be finite and positive, "
                 f"got {self.wheelbase}, {self.ego_radius}, {self.dt}"
             )
-        if np.any(self.obstacle_radii <= 0):
+        if n_obstacles and self.obstacle_radii.min() <= 0:
             raise ValueError(f"Scene.obstacle_radii must be positive, got {self.obstacle_radii}")
         if np.any(self.action_low >= self.action_high):
             raise ValueError(f"Scene.action_low must be below action_high, got {self.action_low} and {self.action_high}")
-        if np.any(np.abs(self.action_low[1:]) >= np.pi / 2) or np.any(np.abs(self.action_high[1:]) >= np.pi / 2):
+        if not -np.pi / 2 < self.action_low[1] < self.action_high[1] < np.pi / 2:  # (the order is checked above)
             raise ValueError(
                 f"Scene steering bounds must lie inside (-pi/2, pi/2), got {self.action_low[1]} and {self.action_high[1]}"
             )
