@@ -5,7 +5,7 @@ from sb3_usdc.safety.cvxpy_backend import CvxpyQP
 from sb3_usdc.safety.filter import FilterResult, SafetyFilter, critic_vote, uncertainty_margin
 from sb3_usdc.safety.qp import ExactQP, ExactSoftQP
 from sb3_usdc.safety.scene import Scene
-from sb3_usdc.safety.wrapper import HOCBFSafetyFilter
+from sb3_usdc.safety.wrapper import HOCBFSafetyFilter, SafetyReport
 
 __all__ = [
     "CvxpyQP",
@@ -15,6 +15,7 @@ __all__ = [
     "HOCBFSafetyFilter",
     "SafetyFilter",
     "SafetyFilterCallback",
+    "SafetyReport",
     "Scene",
     "attach_model",
     "critic_vote",
