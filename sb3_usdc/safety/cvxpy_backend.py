@@ -1,4 +1,4 @@
-"""The cvxpy + Clarabel back-end of the safety QP (E28), ``backend="cvxpy"``: the reference for :class:`ExactQP`.
+"""The cvxpy + Clarabel back-end of the safety QP (E28), ``backend="cvxpy"``: the reference for the fast one.
 
 :class:`CvxpyQP` builds its problems once, lazily, with ``Parameter``s (one (rows, 2) matrix parameter), compiled
 once by cvxpy for Clarabel, and solves them by applying the compiled parameter -> solver-data map itself
