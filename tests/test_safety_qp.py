@@ -7,10 +7,12 @@ import numpy as np
 import pytest
 
 from sb3_usdc.safety import qp
-from sb3_usdc.safety.constraints import normalize_rows, row_violation
-from sb3_usdc.safety.filter import SafetyFilter
-from sb3_usdc.safety.qp import FEASIBILITY_TOL, CvxpyQP, ExactQP, ExactSoftQP, QPSolution, make_backend
+from sb3_usdc.safety.constraints import TTCBFRows, normalize_rows, row_violation
+from sb3_usdc.safety.cvxpy_backend import CvxpyQP
+from sb3_usdc.safety.filter import LadderProblem, LinearRows, SafetyFilter, SolveLog, StageOutcome
+from sb3_usdc.safety.qp import FEASIBILITY_TOL, ExactQP, ExactSoftQP, QPSolution, make_backend
 from sb3_usdc.safety.scene import Scene
+from sb3_usdc.safety.synthetic import random_scenes
 
 LOW = np.array([-5.0, -1.0])
 HIGH = np.array([3.0, 1.0])
@@ -282,6 +284,37 @@ def test_cvxpy_backend_gives_what_problem_solve_gives(options):
     assert seen == {("hard", "optimal"), ("hard", "infeasible"), ("soft", "optimal")}
 
 
+def test_cvxpy_backend_falls_back_to_problem_solve_on_other_cvxpy_versions(monkeypatch):
+    """Another cvxpy version than the supported one: Problem.solve with a warning, the same solutions."""
+    import cvxpy as cp
+
+    from sb3_usdc.safety import cvxpy_backend
+
+    assert cvxpy_backend.cvxpy_internals_supported(cp.__version__), "the installed cvxpy is the supported one"
+    assert cvxpy_backend.cvxpy_internals_supported("1.9.0") and not cvxpy_backend.cvxpy_internals_supported("1.10.0")
+    rng = np.random.default_rng(5)
+    problems = [random_feasible_problem(rng, int(rng.integers(1, 11))) for _ in range(10)]
+    direct = CvxpyQP(n_rows=10)
+    direct.solve(*problems[0][:2], LOW, HIGH, problems[0][2])  # builds its problems (lazily) before the patch
+    monkeypatch.setattr(cp, "__version__", "1.10.0")
+    fallback = CvxpyQP(n_rows=10)
+    with pytest.warns(UserWarning, match="Problem.solve"):
+        fallback.solve(*problems[0][:2], LOW, HIGH, problems[0][2])
+    assert all(isinstance(p, cvxpy_backend._ProblemSolve) for p in fallback._problems.values())
+    for matrix, rhs, u_ref in problems:
+        for method in ("solve", "solve_soft"):
+            a = getattr(direct, method)(matrix, rhs, LOW, HIGH, u_ref)
+            b = getattr(fallback, method)(matrix, rhs, LOW, HIGH, u_ref)
+            assert a.status == b.status and a.raw_status == b.raw_status
+            np.testing.assert_array_equal(a.u, b.u)
+    assert all(isinstance(p, cvxpy_backend._ParametricClarabel) for p in direct._problems.values())
+    # asked for explicitly: no warning
+    monkeypatch.undo()
+    explicit = CvxpyQP(n_rows=10, bypass_problem_solve=False)
+    explicit.solve(*problems[0][:2], LOW, HIGH, problems[0][2])
+    assert all(isinstance(p, cvxpy_backend._ProblemSolve) for p in explicit._problems.values())
+
+
 def test_cvxpy_backend_pickles_without_its_problem():
     backend = CvxpyQP(n_rows=3)
     matrix, rhs, _ = normalize_rows(np.array([[1.0, 0.0]]), np.array([1.0]))
@@ -379,15 +412,30 @@ def test_filter_steering_is_limited_by_lateral_acceleration_unless_u_rl_steers_m
     np.testing.assert_allclose(unlimited, (LOW, HIGH))
 
 
+def linear_ladder(
+    flt: SafetyFilter, matrix: np.ndarray, rhs: np.ndarray, road: np.ndarray, target: np.ndarray, statuses: list | None = None
+) -> StageOutcome:
+    """The ladder on rows that are linear in u, ``g_i(u) = A_i u - b_i`` (no margin), over the box LOW, HIGH."""
+    rows = TTCBFRows(h=np.ones(len(rhs)), coefficients=np.column_stack([-rhs, matrix, np.zeros((len(rhs), 2))]))
+    problem = LadderProblem(
+        rows=rows, linear=LinearRows.around(rows, target), road=road, low=LOW, high=HIGH, target=target, w_full=0.0,
+        w_plain=0.0,
+    )  # fmt: skip
+    log = SolveLog()
+    outcome = flt._ladder(problem, log)
+    if statuses is not None:
+        statuses.extend(log.statuses)
+    return outcome
+
+
 def test_soft_stage_brakes_for_the_car_ahead_whatever_the_car_behind_wants():
     """Infeasible both ways (a car ahead wants a <= -10, one closing from behind a >= 5): brake, do not trade."""
     flt = SafetyFilter()
-    matrix, rhs, norms = normalize_rows(np.array([[-1.0, 0.0], [1.0, 0.0]]), np.array([10.0, 5.0]))
-    obstacles = np.zeros(2, dtype=bool)
-    u, stage, _, violation, _ = flt._ladder(matrix, rhs, norms, obstacles, LOW, HIGH, np.array([2.0, 0.3]), 0.0, 0.0, [])
-    assert stage == "soft"
-    np.testing.assert_allclose(u, [-5.0, 0.3], atol=1e-6)
-    assert violation == pytest.approx(10.0)  # the rear row is still reported
+    matrix, rhs = np.array([[-1.0, 0.0], [1.0, 0.0]]), np.array([10.0, 5.0])
+    outcome = linear_ladder(flt, matrix, rhs, np.zeros(2, dtype=bool), np.array([2.0, 0.3]))
+    assert outcome.stage == "soft" and not outcome.meets_rows
+    np.testing.assert_allclose(outcome.u, [-5.0, 0.3], atol=1e-6)
+    assert outcome.max_violation == pytest.approx(10.0)  # the rear row is still reported
 
 
 @pytest.mark.parametrize("backend", ["fast", "cvxpy"])
@@ -398,21 +446,20 @@ def test_soft_stage_steers_to_meet_the_road_rows(backend):
     u_RL's steering.
     """
     flt = SafetyFilter(backend=backend)
-    matrix, rhs, norms = normalize_rows(np.array([[-1.0, 0.0], [0.0, -1.0]]), np.array([10.0, -0.1]))
-    road = np.array([False, True])
+    matrix, rhs = np.array([[-1.0, 0.0], [0.0, -1.0]]), np.array([10.0, -0.1])
+    road, target = np.array([False, True]), np.array([2.0, 0.3])
     statuses: list[str] = []
-    u, stage, _, violation, _ = flt._ladder(matrix, rhs, norms, road, LOW, HIGH, np.array([2.0, 0.3]), 0.0, 0.0, statuses)
-    assert stage == "soft", statuses
-    np.testing.assert_allclose(u, [-5.0, 0.1], atol=1e-6)
-    assert violation == pytest.approx(5.0)  # the car's row, a_min = -5 against -10
-    u, stage, _, _, _ = flt._ladder(matrix, rhs, norms, np.zeros(2, dtype=bool), LOW, HIGH, np.array([2.0, 0.3]), 0.0, 0.0, [])
-    assert stage == "soft"
-    np.testing.assert_allclose(u, [-5.0, 0.3], atol=1e-6)
+    outcome = linear_ladder(flt, matrix, rhs, road, target, statuses)
+    assert outcome.stage == "soft", statuses
+    np.testing.assert_allclose(outcome.u, [-5.0, 0.1], atol=1e-6)
+    assert outcome.max_violation == pytest.approx(5.0)  # the car's row, a_min = -5 against -10
+    outcome = linear_ladder(flt, matrix, rhs, np.zeros(2, dtype=bool), target)
+    assert outcome.stage == "soft"
+    np.testing.assert_allclose(outcome.u, [-5.0, 0.3], atol=1e-6)
     # soft_steering="rl": u_RL's steering whatever the road rows say
-    rl = SafetyFilter(backend=backend, soft_steering="rl")
-    u, stage, _, _, _ = rl._ladder(matrix, rhs, norms, road, LOW, HIGH, np.array([2.0, 0.3]), 0.0, 0.0, [])
-    assert stage == "soft"
-    np.testing.assert_allclose(u, [-5.0, 0.3], atol=1e-6)
+    outcome = linear_ladder(SafetyFilter(backend=backend, soft_steering="rl"), matrix, rhs, road, target)
+    assert outcome.stage == "soft"
+    np.testing.assert_allclose(outcome.u, [-5.0, 0.3], atol=1e-6)
 
 
 def test_emergency_action_brakes_fully_with_the_rl_steering():
@@ -440,6 +487,28 @@ def test_exact_soft_stage_agrees_with_cvxpy_on_random_problems():
         fast.solve_soft(matrix, rhs, LOW, HIGH, u_ref)
 
 
+def test_backends_agree_on_fuzzed_filter_steps():
+    """
+    Whole filter steps on random scenes and actions: both back-ends take the same stage, flags and action (to 1e-5).
+
+    They used to disagree on ~20 % of the soft steps by 1e-5 in the steering and up to 2e-3 in the acceleration:
+    where u_RL met the road rows, the road QP's optimum was u_RL itself, a corner of its box with no active
+    multiplier, which Clarabel returns only to about the square root of its tolerance, from inside; the soft stage
+    then moved the kinks ``c_i / A_i0`` of rows with a small acceleration weight by that error over ``|A_i0|``. The
+    road QP is now skipped there, and a soft optimum at an end of its range is that end exactly.
+    """
+    rng = np.random.default_rng(0)
+    fast, reference = SafetyFilter(), SafetyFilter(backend="cvxpy")
+    stages: dict[str, int] = {}
+    for scene in random_scenes(300, seed=1):
+        u_rl = np.array([rng.uniform(-5.0, 3.0), rng.uniform(-0.7, 0.7)])
+        a, b = fast.solve(scene, u_rl), reference.solve(scene, u_rl)
+        assert (a.stage, a.intervened, a.meets_rows) == (b.stage, b.intervened, b.meets_rows), (a, b)
+        np.testing.assert_allclose(a.action, b.action, atol=1e-5)
+        stages[a.stage] = stages.get(a.stage, 0) + 1
+    assert stages["soft"] > 100 and stages["hard"] > 30 and stages["none"] > 30, stages
+
+
 def test_filter_rejects_bad_configuration():
     for kwargs, match in [
         (dict(backend="nope"), "back-end"),
@@ -461,10 +530,9 @@ def test_filter_rejects_bad_configuration():
 def test_soft_stage_stays_well_scaled_with_unreachable_rows():
     """A row no action in the box can meet (e.g. a stopped ego already overlapping) must not break the soft solve."""
     flt = SafetyFilter()
-    matrix, rhs, norms = normalize_rows(np.array([[1.0, 0.0], [0.0, 1.0]]), np.array([1e6, 0.5]))
+    matrix, rhs = np.array([[1.0, 0.0], [0.0, 1.0]]), np.array([1e6, 0.5])
     target = np.array([2.0, 0.0])
-    obstacles = np.zeros(2, dtype=bool)
-    u, stage, _, violation, _ = flt._ladder(matrix, rhs, norms, obstacles, LOW, HIGH, target, 0.0, 0.0, statuses := [])
-    assert stage == "soft", statuses
-    np.testing.assert_allclose(u, target, atol=1e-5)  # never above the acceleration of u_RL, its steering kept
-    assert violation == pytest.approx(1e6 - 2.0)
+    outcome = linear_ladder(flt, matrix, rhs, np.zeros(2, dtype=bool), target, statuses := [])
+    assert outcome.stage == "soft", statuses
+    np.testing.assert_array_equal(outcome.u, target)  # never above the acceleration of u_RL, its steering kept
+    assert outcome.max_violation == pytest.approx(1e6 - 2.0) and not outcome.meets_rows

@@ -1,22 +1,26 @@
 """HOCBFSafetyFilter: configuration, modes, the critic vote (E31), pickling, and the callback under VecEnvs."""
 
 import pickle
+import warnings
 
 import gymnasium as gym
 import numpy as np
 import pytest
+from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 from sb3_usdc.common.uncertainty import UncertaintyEstimate
 from sb3_usdc.safety import HOCBFSafetyFilter, SafetyFilterCallback, attach_model, critic_vote, find_safety_filter
 from sb3_usdc.safety.filter import uncertainty_margin
 from sb3_usdc.safety.synthetic import SyntheticSceneEnv
+from sb3_usdc.safety.wrapper import EXECUTED
 from sb3_usdc.usdc import USDC
 
 FULL_THROTTLE = np.array([1.0, 0.0], dtype=np.float32)
 REPORT_KEYS = {
     "mode", "stage", "executed", "executed_action", "rl_action", "cbf_action", "intervened", "max_violation",
-    "ttcbf_residual", "min_h", "n_rows", "solve_time", "filter_time", "margin", "sigma_ju", "p", "vote_share",
+    "ttcbf_residual", "linearizations", "min_h", "n_rows", "solve_time", "filter_time", "margin", "sigma_ju", "p",
+    "vote_share",
 }  # fmt: skip
 
 
@@ -120,7 +124,8 @@ def test_mode_direct_always_filters_with_the_plain_margin():
     _, _, _, _, info = env.step(FULL_THROTTLE)
     report = info["safety"]
     assert set(report) == REPORT_KEYS
-    assert report["intervened"] and report["executed"] == "cbf" and report["stage"] in ("hard", "soft")
+    assert report["intervened"] and report["stage"] in ("hard", "soft")
+    assert report["executed"] == {"hard": "cbf", "soft": "cbf-unsafe"}[report["stage"]]
     assert report["executed_action"][0] < 1.0 and report["executed_action"].dtype == np.float32
     np.testing.assert_array_equal(report["executed_action"], report["cbf_action"])
     assert report["margin"] == pytest.approx(50.0 * 0.1**3) and np.isnan(report["vote_share"])
@@ -134,7 +139,7 @@ def test_mode_direct_always_filters_with_the_plain_margin():
 
 
 @pytest.mark.parametrize(
-    "cvar_rl, percentile, executed", [([3, 3, 1], 0.5, "rl"), ([3, 1, 1], 0.5, "cbf"), ([3, 3, 3], 1.0, "cbf")]
+    "cvar_rl, percentile, executed", [([3, 3, 1], 0.5, "rl-unsafe"), ([3, 1, 1], 0.5, "cbf"), ([3, 3, 3], 1.0, "cbf")]
 )
 def test_mode_usdc_votes_between_rl_and_cbf(cvar_rl, percentile, executed):
     estimator = FakeEstimator(FULL_THROTTLE, cvar_rl, [2, 2, 2], sigma_ju=4.0, percentile=percentile)
@@ -146,7 +151,8 @@ def test_mode_usdc_votes_between_rl_and_cbf(cvar_rl, percentile, executed):
     assert report["vote_share"] == pytest.approx(np.mean(np.array(cvar_rl) >= 2))
     assert report["p"] == percentile and report["sigma_ju"] == 4.0
     assert report["margin"] == pytest.approx(uncertainty_margin(50.0, 0.1, 4.0))
-    expected = FULL_THROTTLE if executed == "rl" else report["cbf_action"]
+    # the vote's u_RL broke the hard rows (that is why the filter intervened): "rl-unsafe"
+    expected = FULL_THROTTLE if executed == "rl-unsafe" else report["cbf_action"]
     np.testing.assert_array_equal(report["executed_action"], expected)
     assert len(estimator.calls) == 2
     np.testing.assert_allclose(estimator.calls[1][0], report["cbf_action"])
@@ -211,7 +217,7 @@ def test_callback_shares_the_live_estimator_with_dummy_vec_env():
     # after learn(): the wrappers report the executed (filtered or voted) action for the replay buffer
     venv.reset()
     _, _, _, infos = venv.step(np.stack([FULL_THROTTLE, FULL_THROTTLE]))
-    assert all(np.isfinite(info["safety"]["sigma_ju"]) and info["safety"]["executed"] in ("rl", "cbf") for info in infos)
+    assert all(np.isfinite(info["safety"]["sigma_ju"]) and info["safety"]["executed"] in EXECUTED for info in infos)
 
 
 def test_callback_sends_copies_to_subproc_vec_env_and_attach_model():
@@ -266,31 +272,53 @@ def test_filter_on_the_intersection_environment():
     assert stages & {"hard", "soft"}  # the filter had work to do
 
 
-def test_callback_sets_process_default_for_filters_without_estimator():
+def tiny_usdc(env) -> USDC:
+    return USDC(
+        "MlpPolicy", env, n_critics=2, n_quantiles=4, learning_starts=5, batch_size=8, buffer_size=100,
+        policy_kwargs=dict(net_arch=[8]),
+    )  # fmt: skip
+
+
+def test_callback_attaches_the_evaluation_envs_of_eval_callbacks():
+    """rl-zoo3's train passes an EvalCallback beside SafetyFilterCallback: its filters get the estimator explicitly."""
+    from stable_baselines3.common.callbacks import EvalCallback
+
+    from sb3_usdc.safety.wrapper import _PROCESS_DEFAULT
+
+    eval_env = DummyVecEnv([lambda: Monitor(HOCBFSafetyFilter(SyntheticSceneEnv(max_steps=5), mode="usdc"))])
+    model = tiny_usdc(HOCBFSafetyFilter(SyntheticSceneEnv(), mode="usdc"))
+    callback = SafetyFilterCallback()
+    evaluation = EvalCallback(eval_env, eval_freq=6, n_eval_episodes=1)  # raises in the eval env without an estimator
+    model.learn(12, callback=[callback, evaluation])
+    assert callback.n_filters == 1 and callback.n_evaluation_filters == 1 and evaluation.n_calls == 12
+    assert find_safety_filter(eval_env.envs[0]).estimator.policy is model.policy
+    assert _PROCESS_DEFAULT["estimator"] is None  # not set without process_default=True
+
+
+def test_process_default_is_opt_in_and_warns_once():
     from sb3_usdc.safety.wrapper import _PROCESS_DEFAULT
 
     class CheckEvalFilter(SafetyFilterCallback):
         def _on_step(self) -> bool:
-            # an env the callback never saw (as rl-zoo3's evaluation env) still filters in usdc mode
+            # an env the callback never saw, in no EvalCallback: it uses the process default, with one warning
             eval_env = HOCBFSafetyFilter(SyntheticSceneEnv(), mode="usdc")
             eval_env.reset(seed=0)
-            eval_env.step(np.zeros(2, dtype=np.float32))
-            self.checked = True
+            with warnings.catch_warnings(record=True) as record:
+                warnings.simplefilter("always")
+                eval_env.step(np.zeros(2, dtype=np.float32))
+                eval_env.step(np.zeros(2, dtype=np.float32))
+            self.warnings = [str(w.message) for w in record]
             return super()._on_step()
 
-    model = USDC(
-        "MlpPolicy",
-        HOCBFSafetyFilter(SyntheticSceneEnv(), mode="usdc"),
-        n_critics=2,
-        n_quantiles=4,
-        learning_starts=5,
-        batch_size=8,
-        buffer_size=100,
-        policy_kwargs=dict(net_arch=[8]),
-    )
+    model = tiny_usdc(HOCBFSafetyFilter(SyntheticSceneEnv(), mode="usdc"))
+    callback = CheckEvalFilter(process_default=True)
+    model.learn(2, callback=callback)
+    assert len(callback.warnings) == 1 and "process default" in callback.warnings[0]
+    assert _PROCESS_DEFAULT["estimator"] is None
+    # without the opt-in, such a filter has no estimator
     callback = CheckEvalFilter()
-    model.learn(10, callback=callback)
-    assert callback.checked and _PROCESS_DEFAULT["estimator"] is None
+    with pytest.raises(RuntimeError, match="attach_model"):
+        model.learn(2, callback=callback)
 
 
 def test_direct_mode_drives_straight_through_the_empty_intersection():
@@ -353,9 +381,9 @@ def test_vote_never_lets_u_rl_through_an_infeasible_qp():
         report = info["safety"]
         seen.add(report["stage"])
         if report["stage"] in ("soft", "emergency"):
-            assert report["executed"] == "cbf" and np.isnan(report["vote_share"])
+            assert report["executed"] == "cbf-unsafe" and np.isnan(report["vote_share"])
         elif report["stage"] in ("hard", "relaxed"):
-            assert report["executed"] == "rl"
+            assert report["executed"] == "rl-unsafe" and report["vote_share"] == 1.0
         if terminated or truncated:
             break
     assert seen & {"soft", "emergency"}, seen
