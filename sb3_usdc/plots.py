@@ -93,7 +93,7 @@ def plot_uncertainty_timeline(steps: list[dict], out: Path, dt: float) -> Path:
     sigma_JU, with the steps where the filtered action was executed shaded.
 
     :param steps: one dict per step with ``rl_action``, ``cbf_action``, ``executed_action`` (normalised, 2 values),
-        ``executed`` (``"rl"`` / ``"cbf"``), ``sigma_eu``, ``sigma_au``, ``sigma_ju``
+        ``executed`` (``"rl"``, ``"cbf"``, ``"rl-unsafe"`` or ``"cbf-unsafe"``), ``sigma_eu``, ``sigma_au``, ``sigma_ju``
     :param out: PNG path
     :param dt: policy step (s)
     """
@@ -103,7 +103,7 @@ def plot_uncertainty_timeline(steps: list[dict], out: Path, dt: float) -> Path:
     import matplotlib.pyplot as plt
 
     time = np.arange(len(steps)) * dt
-    cbf_used = np.array([s["executed"] == "cbf" for s in steps])
+    cbf_used = np.array([s["executed"].startswith("cbf") for s in steps])
     fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
     for ax, index, label in ((axes[0], 0, "a_lon (normalised)"), (axes[1], 1, "delta_f (normalised)")):
         for key, style in (("rl_action", "--"), ("cbf_action", ":"), ("executed_action", "-")):
