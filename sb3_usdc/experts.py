@@ -163,6 +163,9 @@ class RuleBasedExpert(ScriptedDriver):
     :param comfort_deceleration: IDM comfortable deceleration ``b`` (m/s^2)
     :param perception_distance: vehicles beyond this distance are ignored (m)
     :param yield_margin: time margin between the ego's and a foe's occupancy of a conflict zone (s)
+    :param crossing_acceleration: mean acceleration the gap acceptance assumes for the ego's own crossing (m/s^2; the
+        IDM's acceleration fades as the speed nears the cruise speed)
+    :param crossing_speed: cruise speed until the ego's rear has left the box (m/s)
     """
 
     def __init__(
@@ -174,7 +177,9 @@ class RuleBasedExpert(ScriptedDriver):
         comfort_acceleration: float = 3.0,
         comfort_deceleration: float = 3.0,
         perception_distance: float = 80.0,
-        yield_margin: float = 0.0,
+        yield_margin: float = 0.25,
+        crossing_acceleration: float = 2.5,
+        crossing_speed: float = 10.0,
     ) -> None:
         super().__init__(env)
         self.speed = speed
@@ -182,6 +187,8 @@ class RuleBasedExpert(ScriptedDriver):
         self.comfort_acceleration, self.comfort_deceleration = comfort_acceleration, comfort_deceleration
         self.perception_distance = perception_distance
         self.yield_margin = yield_margin
+        self.crossing_acceleration = crossing_acceleration
+        self.crossing_speed = crossing_speed
         self.yielding = False
 
     def _others(self) -> list:
@@ -206,8 +213,8 @@ class RuleBasedExpert(ScriptedDriver):
                         keys.append(key)
         return [junction.paths[key] for key in dict.fromkeys(keys)]
 
-    def must_yield(self, arc: float, speed: float, others: list) -> bool:
-        """Whether a vehicle with the right of way could occupy a conflict zone while the ego crosses."""
+    def must_yield(self, arc: float, speed: float, others: list, cruise: float) -> bool:
+        """Whether a vehicle with the right of way could occupy a conflict zone while the ego crosses at ``cruise``."""
         path, junction = self.path, self.base.junction
         for vehicle in others:
             foe_speed = max(float(vehicle.speed), 0.0)
@@ -217,7 +224,16 @@ class RuleBasedExpert(ScriptedDriver):
                 if not (committed or has_right_of_way(path, arc, speed, foe_path, foe_arc, foe_speed)):
                     continue
                 if not zone_conflict(
-                    junction, path, arc, speed, foe_path, foe_arc, foe_speed, self.comfort_acceleration, self.yield_margin
+                    junction,
+                    path,
+                    arc,
+                    speed,
+                    foe_path,
+                    foe_arc,
+                    foe_speed,
+                    self.crossing_acceleration,
+                    self.yield_margin,
+                    cruise,
                 ):
                     continue
                 if not committed and foe_speed < HELD_SPEED and self._is_held(vehicle, foe_path, foe_arc, others):
@@ -250,13 +266,17 @@ class RuleBasedExpert(ScriptedDriver):
         cruise = self.speed if self.speed is not None else float(self.base.config["reference_speed"])
         arc = self.ego_arc()
         others = self._others()
+        to_line = path.box_entry - 0.5 - (arc + ego.LENGTH / 2)
+        committed = is_committed(path, arc, speed) and not (self.yielding and to_line > -0.5)
         gap, leader_speed = np.inf, 0.0
         if others:
             centres = np.array([v.position for v in others])
             directions = np.array([v.direction for v in others])
             velocities = np.array([v.velocity for v in others])
             circles = centres[:, None, :] + CIRCLE_OFFSETS[None, :, None] * directions[:, None, :]
-            in_box = np.all(np.abs(centres) <= BOX_HALF_SIZE, axis=1)
+            # Before the box, vehicles crossing it are anticipated at constant velocity; once committed, only what is
+            # physically in the way counts (braking inside the box for a predicted crossing would stop the ego there)
+            in_box = np.all(np.abs(centres) <= BOX_HALF_SIZE, axis=1) & (not committed)
             future = predicted_circles(circles[in_box], velocities[in_box])
             arcs, laterals = path.project(np.concatenate([circles.reshape(-1, 2), future.reshape(-1, 2)]))
             n = len(others)
@@ -272,9 +292,10 @@ class RuleBasedExpert(ScriptedDriver):
             )
             k = int(np.argmin(gaps))
             gap, leader_speed = float(gaps[k]), float(speeds[k])
-        to_line = path.box_entry - 0.5 - (arc + ego.LENGTH / 2)
-        committed = is_committed(path, arc, speed) and not (self.yielding and to_line > -0.5)
-        self.yielding = not committed and self.must_yield(arc, speed, others)
+        crossing = arc - ego.LENGTH / 2 < path.box_exit
+        if crossing:
+            cruise = max(cruise, self.crossing_speed)  # cross the box briskly, then settle to the cruise speed
+        self.yielding = not committed and self.must_yield(arc, speed, others, cruise)
         if self.yielding and max(to_line, 0.0) + self.jam_distance < gap:
             gap, leader_speed = max(to_line, 0.0) + self.jam_distance, 0.0  # stop at the line, not a jam distance before
         acceleration = self.comfort_acceleration * (1.0 - (speed / cruise) ** 4)

@@ -261,7 +261,7 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
                 "policy_frequency": 5,  # [Hz]
                 "duration": 20.0,  # [s]
                 "initial_vehicle_count": 10,
-                "initial_exit_share": 0.0,  # share of the initial vehicles placed on exit lanes (past the junction)
+                "initial_exit_share": 0.5,  # share of the initial vehicles placed on exit lanes (past the junction)
                 "spawn_probability": 0.1,  # per policy step at 5 Hz, rescaled for other policy frequencies
                 "vehicle_speed_range": [6.0, 10.0],  # [m/s]
                 "traffic_model": "junction",  # or "highway-env" (its RegulatedRoad yielding, as before)
@@ -424,7 +424,9 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
             record_history=self.config["show_trajectories"],
             neighbour_vehicles_connected_lanes=self.config["neighbour_vehicles_connected_lanes"],
             yield_horizon=self.config["yield_horizon"],
-            traffic=JunctionTraffic(self.junction) if self.config["traffic_model"] == "junction" else None,
+            traffic=JunctionTraffic(self.junction, 1.0 / self.config["simulation_frequency"])
+            if self.config["traffic_model"] == "junction"
+            else None,
         )
         rng = self.np_random
         self.task = TURNS[rng.integers(3)] if self.config["task"] == "random" else self.config["task"]

@@ -16,7 +16,8 @@ from sb3_usdc.envs.road import TURNS, route_for
 ARC_SAMPLING = 1.0
 """Sampling of circular lanes in the route polylines (m): a chord error below 2 cm on the 8 m right-turn radius."""
 CONFLICT_WIDTH = 3.5
-"""Two routes conflict where their centre lines are closer than this (m); adjacent parallel lanes are 4 m apart."""
+"""Two routes conflict where their centre lines are closer than this (m); adjacent parallel lanes are 4 m apart. A
+vehicle occupies a zone from its front's entry to its rear's exit."""
 EXIT_MARGIN = 0.0
 """Conflict zones end at most this far into the exit lane (m): beyond it, merged routes are plain car following."""
 

@@ -34,6 +34,8 @@ PATH_HALF_WIDTH = Vehicle.WIDTH / 2 + CIRCLE_RADIUS + 0.2
 """A circle centre closer than this to a vehicle's path is on its path (m): half its width, the radius, 0.2 m."""
 PREDICTION_TIMES = (0.5, 1.0, 1.5)
 """Prediction times of vehicles in the box for the "about to occupy" test (s)."""
+REACTION_TIME = 1.0
+"""Time a surrounding vehicle needs to react to the ego appearing in its way (s): a driver's perception-reaction time."""
 UNEXPECTED_SPEED = 3.0
 """The ego is predicted in the box ("about to occupy") only below this speed, and is a committed foe only for
 vehicles slower than this at their stop line (m/s)."""
@@ -45,6 +47,9 @@ YIELD_MARGIN = 1.0
 """Time margin between the occupancies of a conflict zone by a yielding vehicle and a foe (s)."""
 YIELD_LOOKAHEAD = 35.0
 """Vehicles further than this from their stop line make no right-of-way decision yet (m)."""
+MERGE_HEADWAY = 1.5
+"""Where two routes merge into one exit lane, the second must reach the box exit this long after the first has left
+it (s): the time headway of the IDM."""
 FOE_HORIZON = 8.0
 """Foes that would reach the conflict zone later than this are ignored (s)."""
 SLOW_ACCELERATION = 2.0
@@ -140,30 +145,42 @@ def zone_conflict(
     foe_speed: float,
     acceleration: float = SLOW_ACCELERATION,
     margin: float = YIELD_MARGIN,
+    max_speed: float = SPEED_LIMIT,
 ) -> bool:
     """
-    Whether a vehicle entering now and a foe would occupy their conflict zone within ``margin`` of each other.
+    Whether a vehicle entering now and a foe would occupy their conflict zone within ``margin`` of each other, or,
+    where the two routes merge into one exit lane, reach the box exit less than :data:`MERGE_HEADWAY` apart (the
+    one behind then follows).
 
-    The vehicle's own crossing assumes ``acceleration`` up to the speed limit, the foe's arrival
+    The vehicle's own crossing assumes ``acceleration`` up to ``max_speed``, the foe's arrival
     :data:`FAST_ACCELERATION` up to :data:`FOE_CRUISE_SPEED` and its departure :data:`SLOW_ACCELERATION` (the widest
     foe window); foes more than :data:`FOE_HORIZON` away are ignored.
 
     :param acceleration: the vehicle's own acceleration while it crosses (m/s^2)
     :param margin: time margin between the two occupancies (s)
+    :param max_speed: the vehicle's own top speed while it crosses (m/s)
     """
     zone = junction.zone(path.route, foe_path.route)
     if zone is None:
         return False
     foe_zone = junction.zone(foe_path.route, path.route)
     half = Vehicle.LENGTH / 2
+    if path.route[-1] == foe_path.route[-1]:  # a merge: order at the box exit, the follower a headway behind
+        if arc - half > path.box_exit or foe_arc - half > foe_path.box_exit:
+            return False
+        own_at = travel_time(path.box_exit - arc - half, speed, acceleration, max_speed)
+        own_clear = travel_time(path.box_exit - arc + half, speed, acceleration, max_speed)
+        foe_at = travel_time(foe_path.box_exit - foe_arc - half, foe_speed, FAST_ACCELERATION, FOE_CRUISE_SPEED)
+        foe_clear = travel_time(foe_path.box_exit - foe_arc + half, foe_speed, SLOW_ACCELERATION, SPEED_LIMIT)
+        return bool(not (foe_clear + margin < own_at or foe_at > own_clear + MERGE_HEADWAY) and foe_at <= FOE_HORIZON)
     if foe_arc - half > foe_zone[1] or arc - half > zone[1]:
         return False  # one of them has left the zone
     foe_in = travel_time(foe_zone[0] - foe_arc - half, foe_speed, FAST_ACCELERATION, FOE_CRUISE_SPEED)
     if foe_in > FOE_HORIZON:
         return False
     foe_out = travel_time(foe_zone[1] - foe_arc + half, foe_speed, SLOW_ACCELERATION, SPEED_LIMIT)
-    own_in = travel_time(zone[0] - arc - half, speed, acceleration, SPEED_LIMIT)
-    own_out = travel_time(zone[1] - arc + half, speed, acceleration, SPEED_LIMIT)
+    own_in = travel_time(zone[0] - arc - half, speed, acceleration, max_speed)
+    own_out = travel_time(zone[1] - arc + half, speed, acceleration, max_speed)
     return bool(own_in < foe_out + margin and foe_in < own_out + margin)
 
 
@@ -175,12 +192,17 @@ class JunctionTraffic:
     class sets ``follows_junction_traffic`` are commanded, the others (the ego) are obstacles and foes only.
 
     :param junction: the junction map of the road network
+    :param frame_duration: duration of one simulation frame, between two :meth:`update` calls (s)
+    :param reaction_time: how long the ego must have been in a vehicle's way before that vehicle reacts (s)
     """
 
-    def __init__(self, junction: JunctionMap) -> None:
+    def __init__(self, junction: JunctionMap, frame_duration: float, reaction_time: float = REACTION_TIME) -> None:
         self.junction = junction
+        self.frame_duration = frame_duration
+        self.reaction_time = reaction_time
         self._leaders: dict[int, tuple[float, float]] = {}
         self._yielding: set[int] = set()
+        self._ego_seen: dict[int, float] = {}  # vehicle -> how long the ego has been in its way (s)
 
     def leader(self, vehicle: Vehicle) -> tuple[float, float] | None:
         """
@@ -249,6 +271,16 @@ class JunctionTraffic:
                 all_laterals[row, current:].reshape(shape),
             )
             gaps[i, i] = np.inf
+        # Reaction time to the ego: drivers respond to one another at once (the junction model coordinates them), to an
+        # ego that appears in their way only after reaction_time (a stopped or waiting ego is seen long before)
+        ego_seen = {}
+        for i in commanded:
+            for j in np.flatnonzero(~is_commanded & np.isfinite(gaps[i])):
+                key = id(members[i])
+                ego_seen[key] = self._ego_seen.get(key, -self.frame_duration) + self.frame_duration
+                if ego_seen[key] < self.reaction_time - 1e-9:
+                    gaps[i, j] = np.inf
+        self._ego_seen = ego_seen
         # Mutual blocking: the vehicle that would reach the other later yields
         times = np.maximum(gaps, 0.0) / np.maximum(speeds, 1.0)[:, None]
         mutual = np.isfinite(gaps) & np.isfinite(gaps.T)
