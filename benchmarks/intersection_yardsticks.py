@@ -16,11 +16,13 @@ Usage::
     python benchmarks/intersection_yardsticks.py traffic --episodes 100
     python benchmarks/intersection_yardsticks.py stopped --episodes 200
     python benchmarks/intersection_yardsticks.py drivers --episodes 200 --policy-frequency 10
+    python benchmarks/intersection_yardsticks.py traffic --env-config '{"traffic_model": "highway-env", "initial_exit_share": 0}'
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import json
 import time
 from collections import Counter, defaultdict
@@ -35,9 +37,12 @@ from sb3_usdc.experts import LaneFollower, RuleBasedExpert
 TASKS = ("left", "straight", "right")
 
 
+EXTRA_CONFIG: dict = {}
+
+
 def make(config: dict) -> gym.Env:
     register_envs()
-    return gym.make(ENV_ID, config=config)
+    return gym.make(ENV_ID, config={**config, **EXTRA_CONFIG})
 
 
 def traffic(episodes: int, density: float, seed: int) -> dict:
@@ -156,8 +161,12 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=10_000, help="episode i is reset with seed + i")
     parser.add_argument("--policy-frequency", type=int, default=10)
     parser.add_argument("--drivers", nargs="+", default=["expert", "never-yield", "random"])
+    parser.add_argument(
+        "--env-config", type=json.loads, default={}, help='JSON dict, e.g. \'{"traffic_model": "highway-env"}\''
+    )
     parser.add_argument("--out", help="write the results as JSON")
     args = parser.parse_args()
+    EXTRA_CONFIG.update(args.env_config)
     start = time.perf_counter()
     if args.what == "traffic":
         results = {f"density x{d:g}": traffic(args.episodes, d, args.seed) for d in (1.0, 2.0)}
@@ -165,7 +174,9 @@ def main() -> None:
         results = stopped(args.episodes, args.seed, args.policy_frequency)
     else:
         results = drivers(args.episodes, args.seed, args.policy_frequency, args.drivers)
-    results["command"] = " ".join(["python benchmarks/intersection_yardsticks.py", args.what, f"--episodes {args.episodes}"])
+    results["command"] = "python benchmarks/intersection_yardsticks.py " + " ".join(
+        f"'{a}'" if " " in a else a for a in sys.argv[1:]
+    )
     results["wall_seconds"] = time.perf_counter() - start
     print(json.dumps(results, indent=2))
     if args.out:

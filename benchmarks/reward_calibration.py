@@ -33,7 +33,7 @@ def rollouts(episodes: int, policy_frequency: int, seed: int) -> list[dict]:
     records = []
     for task in TASKS:
         env = gym.make(ENV_ID, config={"task": task, "policy_frequency": policy_frequency})
-        weight = env.unwrapped.config["destination_reward_weight"]
+        weight = env.unwrapped.reward_weights["destination_reward_weight"]
         for name in ("expert", "never-yield", "random"):
             driver = {"expert": RuleBasedExpert, "never-yield": LaneFollower}.get(name)
             driver = driver(env) if driver else None

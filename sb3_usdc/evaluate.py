@@ -11,12 +11,18 @@ Examples::
     python -m sb3_usdc.evaluate runs/usdc_s0.zip runs/usdc_s1.zip --algo usdc --filter-mode usdc --name USDC
     python -m sb3_usdc.evaluate runs/usdc_s0.zip --algo usdc --filter-mode direct --name Dir-CBF
     python -m sb3_usdc.evaluate --table docs/results/*.json
+    python -m sb3_usdc.evaluate --policy expert --out runs/expert   # the rule-based expert row (not in the paper)
+
+``--policy expert`` (``sb3_usdc.experts.RuleBasedExpert``) and ``--policy never-yield`` (a lane follower at 8 m/s
+that never yields, ``sb3_usdc.experts.LaneFollower``) evaluate scripted drivers instead of zips, with the filter in
+``off`` or ``direct`` mode.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -26,10 +32,15 @@ from tqdm.auto import tqdm
 
 from sb3_usdc.envs import ENV_ID, register_envs
 from sb3_usdc.evaluation import EpisodeResult, aggregate_seeds, episode_outcome, format_table, table_rows, write_results
+from sb3_usdc.experts import LaneFollower, RuleBasedExpert
 from sb3_usdc.zoo import ALGORITHMS
 
 TASKS = ("left", "straight", "right")
 FILTER_MODES = ("off", "usdc", "direct")
+SCRIPTED_POLICIES = {
+    "expert": ("Rule-based expert (not in the paper)", RuleBasedExpert),
+    "never-yield": ("Never-yield lane follower (not in the paper)", LaneFollower),
+}
 
 
 def make_test_env(
@@ -70,14 +81,21 @@ def evaluate_model(
     tasks: tuple[str, ...] = TASKS,
     env_config: dict | None = None,
     progress: bool = True,
+    make_policy: Callable[[gym.Env], Any] | None = None,
 ) -> list[EpisodeResult]:
-    """``episodes`` test episodes of every task (episode ``i`` reset with ``seed + i``)."""
+    """
+    ``episodes`` test episodes of every task (episode ``i`` reset with ``seed + i``).
+
+    :param make_policy: builds the acting policy from each task's environment (a scripted driver bound to it);
+        None acts with ``model``
+    """
     results = []
     bar = tqdm(total=episodes * len(tasks), disable=not progress, desc="episodes")
     for task in tasks:
         env = make_test_env(task, filter_mode, model, env_config)
+        policy = make_policy(env) if make_policy is not None else model
         for i in range(episodes):
-            results.append(run_episode(model, env, seed + i, task))
+            results.append(run_episode(policy, env, seed + i, task))
             bar.update()
         env.close()
     bar.close()
@@ -94,6 +112,9 @@ def load_model(path: str, algo: str) -> Any:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("models", nargs="*", help="one zip per training seed")
+    parser.add_argument(
+        "--policy", default="model", choices=["model", *SCRIPTED_POLICIES], help="evaluate the zips, or a scripted driver"
+    )
     parser.add_argument("--algo", default="usdc", choices=sorted(ALGORITHMS))
     parser.add_argument("--filter-mode", default="off", choices=FILTER_MODES)
     parser.add_argument("--name", default=None, help="method name in the table (default: algo and mode)")
@@ -115,27 +136,47 @@ def main(argv: list[str] | None = None) -> None:
             seeds[data["name"]] = data["n_seeds"]
         print(format_table(merged, seeds))
         return
-    if not args.models:
-        parser.error("give model zips to evaluate, or --table JSON files")
     if args.episodes < 1:
         parser.error("--episodes must be >= 1")
-
-    name = args.name or f"{args.algo} (filter {args.filter_mode})"
-    episodes, per_seed = {}, []
-    for path in args.models:
-        model = load_model(path, args.algo)
+    if args.policy != "model":
+        if args.models or args.filter_mode == "usdc":
+            parser.error(f"--policy {args.policy} takes no zips and filter mode off or direct")
+        label, driver = SCRIPTED_POLICIES[args.policy]
+        name = args.name or (label if args.filter_mode == "off" else f"{label}, filter {args.filter_mode}")
         results = evaluate_model(
-            model, args.episodes, args.seed, args.filter_mode, tuple(args.tasks), args.env_config, not args.no_progress
+            None,
+            args.episodes,
+            args.seed,
+            args.filter_mode,
+            tuple(args.tasks),
+            args.env_config,
+            not args.no_progress,
+            make_policy=driver,
         )
-        episodes[path] = results
-        per_seed.append(table_rows(results))
+        episodes, per_seed = {args.policy: results}, [table_rows(results)]
+        args.models = [args.policy]
+        out = args.out or Path(f"{args.policy}_eval_{args.filter_mode}")
+    elif not args.models:
+        parser.error("give model zips to evaluate, or --table JSON files, or --policy expert")
+    else:
+        name = args.name or f"{args.algo} (filter {args.filter_mode})"
+        episodes, per_seed = {}, []
+        for path in args.models:
+            model = load_model(path, args.algo)
+            results = evaluate_model(
+                model, args.episodes, args.seed, args.filter_mode, tuple(args.tasks), args.env_config, not args.no_progress
+            )
+            episodes[path] = results
+            per_seed.append(table_rows(results))
+        out = args.out or Path(args.models[0]).with_suffix("").with_name(
+            f"{Path(args.models[0]).stem}_eval_{args.filter_mode}"
+        )
     table = aggregate_seeds(per_seed)
-    out = args.out or Path(args.models[0]).with_suffix("").with_name(f"{Path(args.models[0]).stem}_eval_{args.filter_mode}")
     record = {
         "name": name,
         "n_seeds": len(args.models),
         "models": args.models,
-        "algo": args.algo,
+        "algo": args.algo if args.policy == "model" else args.policy,
         "filter_mode": args.filter_mode,
         "episodes_per_task": args.episodes,
         "seed": args.seed,

@@ -262,7 +262,7 @@ def test_arrival_terminates_with_success():
         if terminated or truncated:
             break
     assert terminated and info["arrived"] and info["is_success"] and not info["crashed"]
-    assert info["rewards"]["arrival"] == 50.0
+    assert info["rewards"]["arrival"] == env.reward_weights["arrived_reward"] == 100.0
     assert reward == pytest.approx(sum(info["rewards"].values()))
     assert 100.0 < total < 400.0
 
@@ -275,7 +275,7 @@ def test_leaving_the_road_is_a_collision():
         if terminated or truncated:
             break
     assert terminated and info["crashed"] and info["offroad"] and not info["is_success"]
-    assert info["rewards"]["collision"] == -50.0
+    assert info["rewards"]["collision"] == env.reward_weights["collision_reward"] == -250.0
 
 
 def test_time_limit_truncates_and_freezes():
@@ -346,7 +346,18 @@ def test_waiting_scores_above_a_collision():
             break
     per_step = total / steps
     horizon = env.unwrapped.config["duration"] * env.unwrapped.config["policy_frequency"]
-    assert per_step * horizon > env.unwrapped.config["collision_reward"]
+    assert per_step * horizon > env.unwrapped.reward_weights["collision_reward"]
+
+
+def test_reward_presets():
+    base = make_env()
+    assert base.reward_weights == {"collision_reward": -250.0, "arrived_reward": 100.0, "destination_reward_weight": 1.0}
+    paper = make_env(reward_preset="paper")
+    assert paper.reward_weights == {"collision_reward": -50.0, "arrived_reward": 50.0, "destination_reward_weight": 1.0}
+    mixed = make_env(reward_preset="paper", collision_reward=-100)
+    assert mixed.reward_weights["collision_reward"] == -100.0 and mixed.reward_weights["arrived_reward"] == 50.0
+    with pytest.raises(ValueError, match="reward_preset"):
+        make_env(reward_preset="literal")
 
 
 def test_render_rgb_array(monkeypatch):

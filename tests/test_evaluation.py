@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from sb3_usdc import ENV_ID, USDC
+from sb3_usdc import evaluate
 from sb3_usdc.evaluate import evaluate_model
 from sb3_usdc.evaluation import EpisodeResult, aggregate_seeds, episode_outcome, format_table, table_rows, task_metrics
 
@@ -145,3 +146,14 @@ def test_learning_curves_from_monitor_files(tmp_path):
     assert np.all(data["success"] + data["collision"] + data["frozen"] == 1)
     out = plot_learning_curves([tmp_path / "run0", tmp_path / "run1"], tmp_path / "curves.png", window=5)
     assert out.exists() and out.stat().st_size > 1000
+
+
+def test_expert_row(tmp_path, capsys):
+    out = tmp_path / "expert"
+    evaluate.main(["--policy", "expert", "--episodes", "2", "--tasks", "straight", "--out", str(out), "--no-progress"])
+    printed = capsys.readouterr().out
+    assert "| GS | Rule-based expert (not in the paper) | 100.0 |" in printed
+    record = json.loads(out.with_suffix(".json").read_text())
+    assert record["algo"] == "expert" and record["table"]["straight"]["SR"][0] == 100.0
+    with pytest.raises(SystemExit):
+        evaluate.main(["--policy", "expert", "--filter-mode", "usdc"])

@@ -40,6 +40,13 @@ from sb3_usdc.safety.scene import Scene
 
 TASK_CHOICES = (*TURNS, "random")
 TRAFFIC_MODELS = ("junction", "highway-env")
+REWARD_PRESETS = {
+    # E32-E33 as printed: -50 for a collision, +50 for an arrival, -d_des^2 (normalised d_des)
+    "paper": {"collision_reward": -50.0, "arrived_reward": 50.0, "destination_reward_weight": 1.0},
+    # Returns by outcome as Table I implies (docs/environment.md, "Reward calibration"): a collision episode clearly
+    # negative at 5 and 10 Hz, waiting below zero and above a collision, an expert's success about +230 at 10 Hz
+    "calibrated": {"collision_reward": -250.0, "arrived_reward": 100.0, "destination_reward_weight": 1.0},
+}
 EGO_DYNAMICS = {"kinematic": KinematicBicycleVehicle, "dynamic": DynamicBicycleVehicle}
 
 # Observation normalisation scales (docs/environment.md, "Observation")
@@ -280,9 +287,10 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
                 "reference_speed": 8.0,  # [m/s]
                 "arrival_distance": 20.0,  # [m] into the exit arm
                 "boundary_radius": 10.0,  # [m]
-                "collision_reward": -50.0,
-                "arrived_reward": 50.0,
-                "destination_reward_weight": 0.1,  # w_des in -w_des * d_des^2 (docs/environment.md, "Paper mapping: reward")
+                "reward_preset": "calibrated",  # or "paper" (E32-E33 literally); see REWARD_PRESETS
+                "collision_reward": None,  # None: the preset's
+                "arrived_reward": None,  # None: the preset's
+                "destination_reward_weight": None,  # w_des in -w_des * d_des^2; None: the preset's
                 "reward_position_scale": 20.0,  # [m]
                 "reward_speed_scale": 10.0,  # [m/s]
                 "fast_paths": True,
@@ -378,7 +386,14 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
             raise ValueError(f"initial_exit_share must be in [0, 1], got {config['initial_exit_share']!r}")
         if config["initial_vehicle_count"] < 0 or config["duration"] <= 0:
             raise ValueError("initial_vehicle_count must be >= 0 and duration > 0")
-        weight = config["destination_reward_weight"]
+        if config["reward_preset"] not in REWARD_PRESETS:
+            valid = ", ".join(map(repr, REWARD_PRESETS))
+            raise ValueError(f"unknown reward_preset {config['reward_preset']!r}, valid ones are {valid}")
+        weights = self._reward_weights(config)
+        for key in ("collision_reward", "arrived_reward"):
+            if not np.isfinite(weights[key]):
+                raise ValueError(f"{key} must be finite, got {weights[key]!r}")
+        weight = weights["destination_reward_weight"]
         if not (np.isfinite(weight) and weight >= 0.0):
             raise ValueError(f"destination_reward_weight must be finite and >= 0 (a cost on the distance), got {weight!r}")
         if config["traffic_model"] not in TRAFFIC_MODELS:
@@ -387,6 +402,18 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
         if not config["crash_clear_time"] >= 0.0:
             raise ValueError(f"crash_clear_time must be >= 0 (s), got {config['crash_clear_time']!r}")
         self._vehicle_type()
+
+    @staticmethod
+    def _reward_weights(config: dict) -> dict[str, float]:
+        """The sparse rewards and w_des of ``config``: its ``reward_preset``, overridden by keys that are not None."""
+        weights = dict(REWARD_PRESETS[config["reward_preset"]])
+        weights.update({key: float(config[key]) for key in weights if config[key] is not None})
+        return weights
+
+    @property
+    def reward_weights(self) -> dict[str, float]:
+        """``collision_reward``, ``arrived_reward`` and ``destination_reward_weight`` in force (preset and overrides)."""
+        return self._reward_weights(self.config)
 
     @property
     def action_low(self) -> np.ndarray:
@@ -698,12 +725,13 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
         else:
             r_safe = -3.0 * (1.0 - d_veh / 5.0)
         d_des = m["remaining"] / self._initial_remaining
+        weights = self.reward_weights
         return {
-            "collision": float(self.config["collision_reward"]) if crashed else 0.0,  # E32b
-            "arrival": float(self.config["arrived_reward"]) if arrived else 0.0,  # E32c
+            "collision": weights["collision_reward"] if crashed else 0.0,  # E32b
+            "arrival": weights["arrived_reward"] if arrived else 0.0,  # E32c
             "reference": 3.0 / (1.0 + m["r_ref"]),  # E33a-b
             "action": -float(action @ (R_U_WEIGHTS * action) + delta_u @ (R_DELTA_WEIGHTS * delta_u)),  # E33c, r_act
-            "destination": -float(self.config["destination_reward_weight"] * d_des**2),  # E33c, r_des (weighted)
+            "destination": -weights["destination_reward_weight"] * d_des**2,  # E33c, r_des (weighted)
             "safety": r_safe,  # E33d
         }
 
