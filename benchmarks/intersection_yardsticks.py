@@ -22,8 +22,8 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import sys
 import json
+import sys
 import time
 from collections import Counter, defaultdict
 
