@@ -16,7 +16,7 @@ Usage::
     python benchmarks/intersection_yardsticks.py traffic --episodes 100
     python benchmarks/intersection_yardsticks.py stopped --episodes 200
     python benchmarks/intersection_yardsticks.py drivers --episodes 200 --policy-frequency 10
-    python benchmarks/intersection_yardsticks.py traffic --env-config '{"traffic_model": "highway-env", "initial_exit_share": 0}'
+    python benchmarks/intersection_yardsticks.py traffic --env-config '{"traffic_model": "highway-env"}'
 """
 
 from __future__ import annotations
