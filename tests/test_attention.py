@@ -8,7 +8,12 @@ import pytest
 import torch as th
 from stable_baselines3 import SAC
 
-from sb3_usdc.common.attention import IntersectionAttentionExtractor, cosine_positional_encoding
+from sb3_usdc.common.attention import (
+    IntersectionAttentionExtractor,
+    MaskedMultiHeadAttention,
+    cosine_positional_encoding,
+    masked_softmax,
+)
 from sb3_usdc.envs.layout import ObservationLayout, flat_concat
 
 SMALL = ObservationLayout(n_vehicles=4, n_waypoints=3)
@@ -116,6 +121,36 @@ def test_all_vehicles_absent_is_finite(extractor):
     noisy = blocks["vehicles"] + rng.normal(size=blocks["vehicles"].shape) * (np.arange(6) > 0)
     with th.no_grad():
         assert th.equal(features.detach(), extractor(flatten(dict(blocks, vehicles=noisy))))
+
+
+def test_masked_softmax_is_the_softmax_over_valid_entries():
+    th.manual_seed(0)
+    scores = th.randn(64, 4, 3, 11) * 30.0  # large spread: exponents below the clamp occur
+    mask = th.rand(64, 1, 1, 11) < 0.5
+    mask[..., 0] = True
+    expected = scores.masked_fill(~mask, float("-inf")).softmax(dim=-1)
+    weights = masked_softmax(scores, mask)
+    assert th.allclose(weights, expected, atol=1e-6, rtol=0)
+    assert th.equal(weights[~mask.expand_as(weights)], th.zeros(int((~mask.expand_as(weights)).sum())))
+    # masked scores of any size, inf included, change nothing
+    assert th.equal(masked_softmax(scores.masked_fill(~mask, float("inf")), mask), weights)
+
+
+def test_single_query_attention_folds_the_projections():
+    """The ego-attention (one query) computes the same function as the projected multi-query path."""
+    th.manual_seed(0)
+    attention = MaskedMultiHeadAttention(16, 4)
+    tokens = th.randn(32, 5, 16, requires_grad=True)
+    mask = th.rand(32, 5) < 0.5
+    mask[:, 0] = True
+    queries = tokens[:, :1]
+    folded = attention(queries, tokens, mask)
+    q = (attention.query(queries) / 2.0).view(32, 1, 4, 4)  # head_dim 4
+    projected = attention.out(attention._attend(q, tokens, mask).reshape(32, 1, 16))
+    assert th.allclose(folded, projected, atol=1e-6, rtol=0)
+    grads = th.autograd.grad(folded.sum(), [tokens, *attention.parameters()])
+    expected = th.autograd.grad(projected.sum(), [tokens, *attention.parameters()])
+    assert all(th.allclose(g, e, atol=1e-5, rtol=0) for g, e in zip(grads, expected, strict=True))
 
 
 @pytest.mark.parametrize(

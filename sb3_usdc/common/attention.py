@@ -55,12 +55,42 @@ def cosine_positional_encoding(n_positions: int, dim: int) -> th.Tensor:
     return th.stack([th.sin(angle), th.cos(angle)], dim=-1).reshape(n_positions, -1)[:, :dim]
 
 
+# Exponents below this are clamped in :func:`masked_softmax`: exp(-80) ~ 2e-35 is still a normal float32, and the
+# weights it stands for are below that, so the result is the softmax to float rounding without ever computing exp(-inf)
+# or a subnormal (both take a slow path on CPU).
+_MIN_EXPONENT = -80.0
+
+
+def masked_softmax(scores: th.Tensor, mask: th.Tensor) -> th.Tensor:
+    """
+    Softmax over the last dimension, restricted to the entries where ``mask`` is True (the others get exactly 0).
+
+    Computed as ``exp(s - max) * mask / sum``, with the max taken over the valid entries and the exponent clamped to
+    ``[-80, 0]``: this avoids ``exp(-inf)`` and subnormal results (slow on CPU), and ``torch.softmax`` over a last
+    dimension as short as the attention's number of tokens (several times slower than these element-wise passes on
+    CPU, see ``benchmarks/RESULTS.md``). Every row needs at least one valid entry.
+
+    :param scores: shape (..., n)
+    :param mask: bool, broadcastable to ``scores``, True where the entry takes part
+    :return: weights, shape (..., n), summing to 1 over the valid entries of each row
+    """
+    # the shift cancels out of the softmax, so it needs no gradient
+    shift = scores.detach().masked_fill(~mask, float("-inf")).amax(dim=-1, keepdim=True)
+    weights = (scores - shift).clamp(_MIN_EXPONENT, 0.0).exp() * mask
+    return weights / weights.sum(dim=-1, keepdim=True)
+
+
 class MaskedMultiHeadAttention(nn.Module):
     """
     Multi-head scaled dot-product attention with a key mask, followed by "Concat & Linear" (Fig. 3).
 
     Masked keys get a weight of exactly 0, so their values have no influence. The caller must leave at least one
     valid key per row (the extractor always keeps the ego token), otherwise the softmax is undefined.
+
+    A single query (the ego-attention of hop 2) is computed with the key and value projections folded into the
+    query side: ``q_h . (W_k t_j + b_k) = (W_k^T q_h) . t_j + const`` (the constant cancels in the softmax) and
+    ``sum_j a_j (W_v t_j + b_v) = W_v (sum_j a_j t_j) + b_v``. The same function and parameters, without projecting
+    every token (several times fewer operations for one query over ``1 + N_SV`` tokens).
 
     :param embed_dim: token size (must be divisible by ``n_heads``)
     :param n_heads: number of attention heads ``h``
@@ -84,13 +114,33 @@ class MaskedMultiHeadAttention(nn.Module):
         :return: shape (batch, n_queries, embed_dim)
         """
         batch, n_queries, embed_dim = queries.shape
-        n_tokens = tokens.shape[1]
-        q = self.query(queries).view(batch, n_queries, self.n_heads, self.head_dim).transpose(1, 2)
-        k, v = self.key_value(tokens).view(batch, n_tokens, 2, self.n_heads, self.head_dim).permute(2, 0, 3, 1, 4)
-        scores = q @ k.transpose(-2, -1) / math.sqrt(self.head_dim)  # (batch, heads, n_queries, n_tokens)
-        scores = scores.masked_fill(~key_mask[:, None, None, :], float("-inf"))
-        heads = scores.softmax(dim=-1) @ v  # (batch, heads, n_queries, head_dim)
-        return self.out(heads.transpose(1, 2).reshape(batch, n_queries, embed_dim))
+        q = (self.query(queries) / math.sqrt(self.head_dim)).view(batch, n_queries, self.n_heads, self.head_dim)
+        heads = self._attend_one(q[:, 0], tokens, key_mask) if n_queries == 1 else self._attend(q, tokens, key_mask)
+        return self.out(heads.reshape(batch, n_queries, embed_dim))
+
+    def _attend(self, q: th.Tensor, tokens: th.Tensor, key_mask: th.Tensor) -> th.Tensor:
+        """
+        :param q: scaled queries, shape (batch, n_queries, n_heads, head_dim)
+        :return: the heads, shape (batch, n_queries, n_heads, head_dim)
+        """
+        batch, n_tokens, _ = tokens.shape
+        k, v = self.key_value(tokens).view(batch, n_tokens, 2, self.n_heads, self.head_dim).permute(2, 0, 3, 1, 4).unbind(0)
+        weights = masked_softmax(q.transpose(1, 2) @ k.transpose(-2, -1), key_mask[:, None, None, :])
+        return (weights @ v).transpose(1, 2)  # (batch, heads, n_queries, head_dim) -> (batch, n_queries, heads, head_dim)
+
+    def _attend_one(self, q: th.Tensor, tokens: th.Tensor, key_mask: th.Tensor) -> th.Tensor:
+        """
+        One query with the projections folded (see the class docstring).
+
+        :param q: scaled query, shape (batch, n_heads, head_dim)
+        :return: the heads, shape (batch, n_heads, head_dim)
+        """
+        embed_dim = tokens.shape[-1]
+        key_weight, value_weight = self.key_value.weight.view(2, self.n_heads, self.head_dim, embed_dim)
+        value_bias = self.key_value.bias.view(2, self.n_heads, self.head_dim)[1]
+        query_keys = th.einsum("bhd,hde->bhe", q, key_weight)  # W_k^T q per head
+        weights = masked_softmax(query_keys @ tokens.transpose(1, 2), key_mask[:, None, :])  # (batch, heads, n_tokens)
+        return th.einsum("bhe,hde->bhd", weights @ tokens, value_weight) + value_bias
 
 
 class WaypointEncoder(nn.Module):
