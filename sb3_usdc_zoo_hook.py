@@ -5,6 +5,7 @@ before anything user-supplied is imported. The installed ``sb3_usdc_zoo.pth`` im
 start; it only adds a finder to ``sys.meta_path`` (nothing heavy is imported). When ``rl_zoo3.utils`` or
 ``rl_zoo3.hyperparams_opt`` is imported later, the finder runs :func:`sb3_usdc.zoo.register` right after the module
 has executed, which adds ``usdc`` and ``dsac`` to ``ALGOS`` and their Optuna samplers to ``HYPERPARAMS_SAMPLER``.
+Whatever goes wrong while registering gives a ``RuntimeWarning``, never an error inside rl-zoo3's own import.
 Set ``SB3_USDC_NO_ZOO_HOOK=1`` to switch it off.
 """
 
@@ -13,6 +14,7 @@ from __future__ import annotations
 import importlib.machinery
 import os
 import sys
+import warnings
 
 TARGETS = ("rl_zoo3.utils", "rl_zoo3.hyperparams_opt")
 
@@ -30,9 +32,12 @@ class RegisterAfterImport:
 
         def exec_module(module):  # type: ignore[no-untyped-def]
             original_exec_module(module)
-            from sb3_usdc.zoo import register
+            try:
+                from sb3_usdc.zoo import register
 
-            register()
+                register()
+            except Exception as error:  # rl-zoo3 must import whatever goes wrong here (sb3_usdc itself broken, ...)
+                warnings.warn(f"sb3-usdc could not register with rl-zoo3: {error!r}", RuntimeWarning, stacklevel=2)
 
         spec.loader.exec_module = exec_module  # type: ignore[method-assign]
         return spec

@@ -7,6 +7,7 @@ Normally done automatically when rl-zoo3 is imported (see the top-level module `
 from __future__ import annotations
 
 import sys
+import warnings
 from typing import Any
 
 from sb3_usdc.dsac import DSAC
@@ -55,14 +56,34 @@ def sample_usdc_params(trial: Any, n_actions: int, n_envs: int, additional_args:
 
 
 def register() -> None:
-    """Add USDC and DSAC to whichever rl-zoo3 registries are already imported (idempotent)."""
-    utils = sys.modules.get("rl_zoo3.utils")
-    if utils is not None:
-        utils.ALGOS.update(ZOO_ALGORITHMS)
-    hyperparams_opt = sys.modules.get("rl_zoo3.hyperparams_opt")
-    if hyperparams_opt is not None:
-        hyperparams_opt.HYPERPARAMS_SAMPLER.update(usdc=sample_usdc_params, dsac=sample_dsac_params)
-        # turns a stored trial's raw params into hyper-parameters: SAC's converter passes our extra keys through
-        hyperparams_opt.HYPERPARAMS_CONVERTER.update(
-            usdc=hyperparams_opt.HYPERPARAMS_CONVERTER["sac"], dsac=hyperparams_opt.HYPERPARAMS_CONVERTER["sac"]
+    """
+    Add USDC and DSAC to whichever rl-zoo3 registries are already imported (idempotent).
+
+    A layout of rl-zoo3 this does not know (a registry renamed, no SAC entry to copy) gives a ``RuntimeWarning`` and
+    leaves rl-zoo3 as it is: this runs inside rl-zoo3's own imports, which must never fail because of it.
+    """
+    try:
+        _register()
+    except (AttributeError, KeyError, TypeError) as error:
+        warnings.warn(
+            f"sb3-usdc could not register usdc / dsac with this rl-zoo3 ({type(error).__name__}: {error}); "
+            "rl-zoo3 works without them",
+            RuntimeWarning,
+            stacklevel=2,
         )
+
+
+def _register() -> None:
+    utils = sys.modules.get("rl_zoo3.utils")
+    hyperparams_opt = sys.modules.get("rl_zoo3.hyperparams_opt")
+    # everything is looked up before anything is changed, so that a failure leaves rl-zoo3 untouched
+    algos = utils.ALGOS if utils is not None else None
+    if hyperparams_opt is not None:
+        samplers, converters = hyperparams_opt.HYPERPARAMS_SAMPLER, hyperparams_opt.HYPERPARAMS_CONVERTER
+        # turns a stored trial's raw params into hyper-parameters: SAC's converter passes our extra keys through
+        sac_converter = converters["sac"]
+    if algos is not None:
+        algos.update(ZOO_ALGORITHMS)
+    if hyperparams_opt is not None:
+        samplers.update(usdc=sample_usdc_params, dsac=sample_dsac_params)
+        converters.update(usdc=sac_converter, dsac=sac_converter)

@@ -130,3 +130,21 @@ def test_rl_zoo3_intersection_with_safety_filter_train_eval_enjoy(tmp_path):
     out = run(["-m", "rl_zoo3.enjoy", "--algo", "usdc", "--env", env_id, "-f", str(logs), "--exp-id", "1", "-n", "30",
                "--no-render"], tmp_path)  # fmt: skip
     assert "Traceback" not in out
+
+
+def test_register_with_an_unknown_rl_zoo3_layout_warns_and_changes_nothing(monkeypatch):
+    import types
+
+    from sb3_usdc.zoo import register
+
+    algos: dict = {}
+    monkeypatch.setitem(sys.modules, "rl_zoo3.utils", types.SimpleNamespace(ALGOS=algos))
+    monkeypatch.setitem(
+        sys.modules, "rl_zoo3.hyperparams_opt", types.SimpleNamespace(HYPERPARAMS_SAMPLER={}, HYPERPARAMS_CONVERTER={})
+    )
+    with pytest.warns(RuntimeWarning, match="could not register"):
+        register()  # no SAC converter to copy
+    assert algos == {}
+    monkeypatch.setitem(sys.modules, "rl_zoo3.utils", types.SimpleNamespace())  # no ALGOS
+    with pytest.warns(RuntimeWarning, match="AttributeError"):
+        register()
