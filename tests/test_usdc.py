@@ -4,6 +4,7 @@ tests, uncertainty, save/load."""
 import subprocess
 import sys
 import textwrap
+import warnings
 
 import gymnasium as gym
 import numpy as np
@@ -14,7 +15,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_usdc import DSAC, USDC
-from sb3_usdc.common.buffers import BootstrapReplayBuffer, DictBootstrapReplayBuffer
+from sb3_usdc.common.buffers import BootstrapReplayBuffer, DictBootstrapReplayBuffer, NStepBootstrapReplayBuffer
 from sb3_usdc.common.quantiles import member_cvar
 from sb3_usdc.common.uncertainty import (
     RunningBuffer,
@@ -62,12 +63,48 @@ class DictObsEnv(gym.Env):
         (dict(n_quantiles=0), "n_quantiles"),
         (dict(uncertainty_buffer_size=0), "uncertainty_buffer_size"),
         (dict(target_mode="max"), "target_mode"),
-        (dict(policy_kwargs=dict(n_critics=7)), "n_critics"),
+        (dict(prior_scale=float("nan")), "prior_scale"),
+        (dict(policy_kwargs=dict(prior_scale=float("nan"))), "prior_scale"),
+        (dict(n_critics=2.0), "n_critics"),
+        (dict(policy_kwargs=dict(n_critics=2.5)), "n_critics"),
+        (dict(n_quantiles=8.0), "n_quantiles"),
+        (dict(uncertainty_buffer_size=10.5), "uncertainty_buffer_size"),
     ],
 )
 def test_bad_hyperparameters_raise(kwargs, name):
     with pytest.raises(ValueError, match=name):
         USDC("MlpPolicy", "Pendulum-v1", **kwargs)
+
+
+def test_sac_spelling_of_the_critic_count_is_accepted():
+    with pytest.warns(UserWarning, match=r"policy_kwargs\['n_critics'\]=1 overrides n_critics=5"):
+        model = USDC("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(n_critics=1), buffer_size=100)
+    assert model.n_critics == model.critic.n_critics == model.replay_buffer.masks.shape[-1] == 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the same values in both places: no warning
+        dsac = DSAC("MlpPolicy", "Pendulum-v1", n_quantiles=8, policy_kwargs=dict(n_critics=2, n_quantiles=8), buffer_size=100)
+    assert (dsac.critic.n_critics, dsac.critic.n_quantiles) == (2, 8)
+
+
+def test_n_step_returns_keep_the_bootstrap_masks():
+    model = small_usdc(n_steps=3, gamma=0.9)
+    assert isinstance(model.replay_buffer, NStepBootstrapReplayBuffer)
+    assert (model.replay_buffer.n_steps, model.replay_buffer.gamma) == (3, 0.9)
+    model.learn(40)
+    samples = model.replay_buffer.sample(16)
+    assert samples.masks.shape == (16, 3) and samples.discounts.shape == (16, 1)
+    assert th.all((samples.discounts == 0.9**3) | (samples.discounts < 0.9**2 + 1e-6))  # episode ends shorten n
+    dsac = DSAC("MlpPolicy", "Pendulum-v1", n_steps=3, **SMALL)  # SB3's own n-step buffer
+    dsac.learn(40)
+
+
+def test_loading_the_other_algorithm_raises(tmp_path):
+    small_usdc().save(tmp_path / "usdc")
+    DSAC("MlpPolicy", "Pendulum-v1", buffer_size=100).save(tmp_path / "dsac")
+    with pytest.raises(ValueError, match=r"load it with USDC\.load"):
+        DSAC.load(tmp_path / "usdc")
+    with pytest.raises(ValueError, match=r"DSAC\.load"):
+        USDC.load(tmp_path / "dsac")
 
 
 def test_wrong_replay_buffer_and_action_space_raise():

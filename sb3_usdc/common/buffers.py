@@ -7,7 +7,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
+from stable_baselines3.common.buffers import DictReplayBuffer, NStepReplayBuffer, ReplayBuffer
 from stable_baselines3.common.type_aliases import TensorDict
 from stable_baselines3.common.vec_env import VecNormalize
 
@@ -32,13 +32,15 @@ class DictBootstrapReplayBufferSamples(NamedTuple):
     discounts: th.Tensor | None = None
 
 
-class _BootstrapMasksMixin:
+class BootstrapMasksMixin:
     """
     Draws ``m ~ Bernoulli(p)^N`` once per transition when it is added and returns it with every sample.
 
     The masks live in ``self.masks`` (buffer_size, n_envs, n_critics), so they are saved and loaded with the
     buffer (``save_replay_buffer`` / ``load_replay_buffer``). Sampling reuses SB3's ``_get_samples``: the
-    environment indices SB3 draws are reproduced by drawing them first from the same global numpy state.
+    environment indices SB3 draws are reproduced by drawing them first from the same global numpy state. A sample
+    carries the mask of the transition it starts with (with n-step returns too). Keyword arguments other than the
+    two below go to the SB3 buffer (``n_steps`` and ``gamma`` of ``NStepReplayBuffer``).
     """
 
     buffer_size: int
@@ -58,9 +60,17 @@ class _BootstrapMasksMixin:
         handle_timeout_termination: bool = True,
         n_critics: int = 5,
         bootstrap_prob: float = 0.8,
+        **kwargs: Any,
     ):
         super().__init__(  # type: ignore[call-arg]
-            buffer_size, observation_space, action_space, device, n_envs, optimize_memory_usage, handle_timeout_termination
+            buffer_size,
+            observation_space,
+            action_space,
+            device,
+            n_envs,
+            optimize_memory_usage,
+            handle_timeout_termination,
+            **kwargs,
         )
         if n_critics < 1:
             raise ValueError(f"n_critics must be >= 1, got {n_critics}")
@@ -85,7 +95,7 @@ class _BootstrapMasksMixin:
         return self.samples_class(*samples[:5], masks=masks, discounts=samples.discounts)
 
 
-class BootstrapReplayBuffer(_BootstrapMasksMixin, ReplayBuffer):
+class BootstrapReplayBuffer(BootstrapMasksMixin, ReplayBuffer):
     """
     SB3 ``ReplayBuffer`` with per-member bootstrap masks (E18).
 
@@ -103,9 +113,18 @@ class BootstrapReplayBuffer(_BootstrapMasksMixin, ReplayBuffer):
     samples_class = BootstrapReplayBufferSamples
 
 
-class DictBootstrapReplayBuffer(_BootstrapMasksMixin, DictReplayBuffer):
+class DictBootstrapReplayBuffer(BootstrapMasksMixin, DictReplayBuffer):
     """
     SB3 ``DictReplayBuffer`` with per-member bootstrap masks (E18); parameters as :class:`BootstrapReplayBuffer`.
     """
 
     samples_class = DictBootstrapReplayBufferSamples
+
+
+class NStepBootstrapReplayBuffer(BootstrapMasksMixin, NStepReplayBuffer):
+    """
+    SB3 ``NStepReplayBuffer`` (n-step returns, ``discounts`` in every sample) with per-member bootstrap masks (E18);
+    parameters as :class:`BootstrapReplayBuffer`, plus ``n_steps`` and ``gamma``.
+    """
+
+    samples_class = BootstrapReplayBufferSamples

@@ -9,7 +9,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BaseModel
 from stable_baselines3.common.preprocessing import get_action_dim, get_flattened_obs_dim, is_image_space, preprocess_obs
-from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, CombinedExtractor, FlattenExtractor
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, CombinedExtractor, FlattenExtractor, NatureCNN
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.sac.policies import SACPolicy
 from torch import nn
@@ -40,7 +40,7 @@ class QuantileEnsembleCritic(BaseModel):
 
     :param observation_space: observation space
     :param action_space: action space
-    :param net_arch: hidden layer sizes of every member (and of every prior)
+    :param net_arch: hidden layer sizes of every member
     :param features_extractor: features extractor of the trainable part
     :param features_dim: its output size
     :param activation_fn: activation function
@@ -49,6 +49,7 @@ class QuantileEnsembleCritic(BaseModel):
     :param n_quantiles: quantiles per member ``N_q``
     :param prior_scale: prior factor ``rho >= 0`` (0: no prior network)
     :param share_features_extractor: whether the features extractor is the actor's (then not trained by the critic)
+    :param prior_net_arch: hidden layer sizes of every prior network; ``None``: the same as ``net_arch``
     """
 
     features_extractor: BaseFeaturesExtractor
@@ -66,6 +67,7 @@ class QuantileEnsembleCritic(BaseModel):
         n_quantiles: int = 32,
         prior_scale: float = 0.0,
         share_features_extractor: bool = False,
+        prior_net_arch: list[int] | None = None,
     ):
         super().__init__(
             observation_space, action_space, features_extractor=features_extractor, normalize_images=normalize_images
@@ -79,7 +81,10 @@ class QuantileEnsembleCritic(BaseModel):
         self.prior_net = None
         if prior_scale > 0:
             prior_input = flat_observation_dim(observation_space) + action_dim
-            self.prior_net = create_ensemble_mlp(n_critics, prior_input, n_quantiles, net_arch, activation_fn, trainable=False)
+            prior_arch = net_arch if prior_net_arch is None else prior_net_arch
+            self.prior_net = create_ensemble_mlp(
+                n_critics, prior_input, n_quantiles, prior_arch, activation_fn, trainable=False
+            )
         # the features are the flattened observation as it is (preprocess_obs of a non-image Box is a float cast, then
         # SB3's FlattenExtractor), i.e. also the prior's input: predict_quantiles computes them with two tensor ops
         space = self.observation_space
@@ -164,6 +169,8 @@ class QuantileEnsemblePolicy(SACPolicy):
     :param n_critics: ensemble size ``N``
     :param n_quantiles: quantiles per member ``N_q``
     :param prior_scale: prior factor ``rho >= 0`` (E16)
+    :param prior_net_arch: hidden layer sizes of the fixed prior networks (the paper does not fix them); ``None``: the
+        critic's ``net_arch`` (the only layout before this parameter existed, so older saved models load unchanged)
     """
 
     critic: QuantileEnsembleCritic  # type: ignore[assignment]
@@ -189,10 +196,12 @@ class QuantileEnsemblePolicy(SACPolicy):
         n_quantiles: int = 32,
         prior_scale: float = 0.0,
         share_features_extractor: bool = False,
+        prior_net_arch: list[int] | None = None,
     ):
         # read by make_critic(), which SACPolicy.__init__ calls through _build()
         self.n_quantiles = n_quantiles
         self.prior_scale = prior_scale
+        self.prior_net_arch = prior_net_arch
         super().__init__(
             observation_space,
             action_space,
@@ -214,9 +223,9 @@ class QuantileEnsemblePolicy(SACPolicy):
 
     def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> QuantileEnsembleCritic:  # type: ignore[override]
         critic_kwargs = self._update_features_extractor(self.critic_kwargs, features_extractor)
-        return QuantileEnsembleCritic(**critic_kwargs, n_quantiles=self.n_quantiles, prior_scale=self.prior_scale).to(
-            self.device
-        )
+        return QuantileEnsembleCritic(
+            **critic_kwargs, n_quantiles=self.n_quantiles, prior_scale=self.prior_scale, prior_net_arch=self.prior_net_arch
+        ).to(self.device)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
@@ -224,6 +233,7 @@ class QuantileEnsemblePolicy(SACPolicy):
             n_quantiles=self.n_quantiles,
             prior_scale=self.prior_scale,
             share_features_extractor=self.share_features_extractor,
+            prior_net_arch=self.prior_net_arch,
         )
         return data
 
@@ -244,10 +254,27 @@ class MultiInputQuantileEnsemblePolicy(QuantileEnsemblePolicy):
         )
 
 
+class CnnQuantileEnsemblePolicy(QuantileEnsemblePolicy):
+    """:class:`QuantileEnsemblePolicy` for image observations (SB3's ``NatureCNN`` by default, as SAC's ``CnnPolicy``)."""
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        features_extractor_class: type[BaseFeaturesExtractor] = NatureCNN,
+        **kwargs: Any,
+    ):
+        super().__init__(
+            observation_space, action_space, lr_schedule, features_extractor_class=features_extractor_class, **kwargs
+        )
+
+
 class AttentionQuantileEnsemblePolicy(QuantileEnsemblePolicy):
     """
     :class:`QuantileEnsemblePolicy` with the 2-hop attention features extractor of the paper (IV-C, Fig. 3) for
     the flat intersection observation (:class:`~sb3_usdc.common.attention.IntersectionAttentionExtractor`).
+
     """
 
     def __init__(

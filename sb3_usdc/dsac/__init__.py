@@ -1,4 +1,4 @@
 from sb3_usdc.dsac.dsac import DSAC
-from sb3_usdc.dsac.policies import AttentionPolicy, DSACPolicy, MlpPolicy, MultiInputPolicy
+from sb3_usdc.dsac.policies import AttentionPolicy, CnnPolicy, DSACPolicy, MlpPolicy, MultiInputPolicy
 
-__all__ = ["DSAC", "AttentionPolicy", "DSACPolicy", "MlpPolicy", "MultiInputPolicy"]
+__all__ = ["DSAC", "AttentionPolicy", "CnnPolicy", "DSACPolicy", "MlpPolicy", "MultiInputPolicy"]

@@ -3,6 +3,7 @@ base class of USDC."""
 
 from __future__ import annotations
 
+import warnings
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -14,20 +15,13 @@ from stable_baselines3.common.type_aliases import GymEnv, ReplayBufferSamples, S
 from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.sac import SAC
 
+from sb3_usdc.common.buffers import BootstrapMasksMixin
 from sb3_usdc.common.policies import QuantileEnsemblePolicy
 from sb3_usdc.common.quantiles import masked_quantile_huber_loss
-from sb3_usdc.dsac.policies import AttentionPolicy, MlpPolicy, MultiInputPolicy
+from sb3_usdc.common.utils import check_integer, check_range
+from sb3_usdc.dsac.policies import AttentionPolicy, CnnPolicy, MlpPolicy, MultiInputPolicy
 
 SelfDSAC = TypeVar("SelfDSAC", bound="DSAC")
-
-
-def _check_range(name: str, value: float, low: float, high: float, low_open: bool = False, high_open: bool = False) -> None:
-    """Raise a ``ValueError`` naming the hyper-parameter if ``value`` is outside the given interval."""
-    too_low = value <= low if low_open else value < low
-    too_high = value >= high if high_open else value > high
-    if too_low or too_high:
-        interval = f"{'(' if low_open else '['}{low}, {high}{')' if high_open else ']'}"
-        raise ValueError(f"{name} must be in {interval}, got {value!r}")
 
 
 class DSAC(SAC):
@@ -64,7 +58,8 @@ class DSAC(SAC):
     :param use_sde_at_warmup: as SAC
     :param stats_window_size: as SAC
     :param tensorboard_log: as SAC
-    :param policy_kwargs: as SAC; ``n_critics`` and ``n_quantiles`` are set from the arguments above
+    :param policy_kwargs: as SAC; ``n_critics`` and ``n_quantiles`` are set from the arguments above unless it holds
+        them (SAC's and TQC's spelling; it wins, with a warning where the two differ)
     :param verbose: as SAC
     :param seed: as SAC
     :param device: as SAC
@@ -73,10 +68,13 @@ class DSAC(SAC):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
         "MlpPolicy": MlpPolicy,
+        "CnnPolicy": CnnPolicy,
         "MultiInputPolicy": MultiInputPolicy,
         "AttentionPolicy": AttentionPolicy,
     }
     policy: QuantileEnsemblePolicy  # type: ignore[assignment]
+    #: whether the critics train on bootstrapped subsets (USDC): a model saved with the other kind is refused on load
+    bootstrapped: ClassVar[bool] = False
 
     def __init__(
         self,
@@ -112,15 +110,13 @@ class DSAC(SAC):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
-        _check_range("n_critics", n_critics, 1, np.inf)
-        _check_range("n_quantiles", n_quantiles, 1, np.inf)
-        _check_range("huber_kappa", huber_kappa, 0.0, np.inf, low_open=True)
-        self.n_critics = int(n_critics)
-        self.n_quantiles = int(n_quantiles)
+        policy_kwargs = self._policy_kwargs_with(dict(policy_kwargs or {}), n_critics=n_critics, n_quantiles=n_quantiles)
+        check_integer("n_critics", policy_kwargs["n_critics"], 1)
+        check_integer("n_quantiles", policy_kwargs["n_quantiles"], 1)
+        check_range("huber_kappa", huber_kappa, 0.0, np.inf, low_open=True)
+        self.n_critics = int(policy_kwargs["n_critics"])
+        self.n_quantiles = int(policy_kwargs["n_quantiles"])
         self.huber_kappa = float(huber_kappa)
-        policy_kwargs = self._policy_kwargs_with(
-            dict(policy_kwargs or {}), n_critics=self.n_critics, n_quantiles=self.n_quantiles
-        )
         super().__init__(
             policy,
             env,
@@ -154,16 +150,29 @@ class DSAC(SAC):
 
     @staticmethod
     def _policy_kwargs_with(policy_kwargs: dict[str, Any], **values: Any) -> dict[str, Any]:
-        """Put the algorithm's critic hyper-parameters into ``policy_kwargs``, refusing contradicting values."""
+        """
+        Put the algorithm's critic hyper-parameters into ``policy_kwargs`` where it does not hold them already: a value
+        it holds (SAC's spelling ``policy_kwargs=dict(n_critics=...)``) wins, with a warning where the two differ.
+        """
         for key, value in values.items():
             if key in policy_kwargs and policy_kwargs[key] != value:
-                raise ValueError(
-                    f"policy_kwargs['{key}']={policy_kwargs[key]!r} contradicts {key}={value!r}: pass it to the algorithm only"
-                )
-            policy_kwargs[key] = value
+                warnings.warn(f"policy_kwargs['{key}']={policy_kwargs[key]!r} overrides {key}={value!r}", stacklevel=3)
+            policy_kwargs.setdefault(key, value)
         return policy_kwargs
 
     def _setup_model(self) -> None:
+        # a model saved by USDC has a replay buffer with bootstrap masks and prior networks (USDC always sets
+        # prior_scale); a model saved by DSAC or SAC has neither. load() replaces policy_kwargs and the buffer class
+        # with the saved ones before calling this, so the wrong class is refused before the networks are built.
+        masked = self.replay_buffer_class is not None and issubclass(self.replay_buffer_class, BootstrapMasksMixin)
+        if self.bootstrapped and not masked and self.replay_buffer_class is not None:
+            raise ValueError(
+                f"{type(self).__name__} needs a replay buffer with bootstrap masks (BootstrapReplayBuffer, "
+                f"NStepBootstrapReplayBuffer or DictBootstrapReplayBuffer), got {self.replay_buffer_class.__name__}: "
+                "a model saved by DSAC or SAC loads with DSAC.load or SAC.load"
+            )
+        if not self.bootstrapped and masked and "prior_scale" in self.policy_kwargs:
+            raise ValueError("this is a model saved by USDC (bootstrap masks, prior networks): load it with USDC.load")
         super()._setup_model()
         if not isinstance(self.policy, QuantileEnsemblePolicy):
             raise ValueError(f"{type(self).__name__} needs a QuantileEnsemblePolicy, got {type(self.policy).__name__}")
@@ -205,7 +214,8 @@ class DSAC(SAC):
 
     def _target_quantiles(self, replay_data: ReplayBufferSamples, ent_coef: th.Tensor) -> th.Tensor:
         """``r + gamma * (1 - done) * (Z'(s', a') - alpha log pi(a'|s'))`` with ``a' ~ pi(s')`` (E3, E17)."""
-        discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
+        # n-step buffers give gamma^n per sample, shape (B, 1): (B, 1, 1) against the (B, N | 1, N_q) quantiles
+        discounts = replay_data.discounts.unsqueeze(-1) if replay_data.discounts is not None else self.gamma
         with th.no_grad():
             next_actions, next_log_prob = self.actor.action_log_prob(replay_data.next_observations)
             next_quantiles = self._reduce_target_quantiles(self.critic_target(replay_data.next_observations, next_actions))

@@ -2,11 +2,13 @@
 
 from sb3_usdc.common.policies import (
     AttentionQuantileEnsemblePolicy,
+    CnnQuantileEnsemblePolicy,
     MultiInputQuantileEnsemblePolicy,
     QuantileEnsemblePolicy,
 )
 
 DSACPolicy = QuantileEnsemblePolicy
 MlpPolicy = QuantileEnsemblePolicy
+CnnPolicy = CnnQuantileEnsemblePolicy
 MultiInputPolicy = MultiInputQuantileEnsemblePolicy
 AttentionPolicy = AttentionQuantileEnsemblePolicy

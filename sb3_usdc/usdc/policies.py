@@ -2,11 +2,13 @@
 
 from sb3_usdc.common.policies import (
     AttentionQuantileEnsemblePolicy,
+    CnnQuantileEnsemblePolicy,
     MultiInputQuantileEnsemblePolicy,
     QuantileEnsemblePolicy,
 )
 
 USDCPolicy = QuantileEnsemblePolicy
 MlpPolicy = QuantileEnsemblePolicy
+CnnPolicy = CnnQuantileEnsemblePolicy
 MultiInputPolicy = MultiInputQuantileEnsemblePolicy
 AttentionPolicy = AttentionQuantileEnsemblePolicy

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy as copy_module
+import warnings
 from typing import Any, ClassVar
 
 import numpy as np
@@ -13,7 +14,7 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, ReplayBufferSamples, Schedule
 
-from sb3_usdc.common.buffers import BootstrapReplayBuffer, DictBootstrapReplayBuffer, _BootstrapMasksMixin
+from sb3_usdc.common.buffers import BootstrapReplayBuffer, DictBootstrapReplayBuffer, NStepBootstrapReplayBuffer
 from sb3_usdc.common.policies import QuantileEnsemblePolicy
 from sb3_usdc.common.quantiles import member_cvar
 from sb3_usdc.common.uncertainty import (
@@ -23,8 +24,9 @@ from sb3_usdc.common.uncertainty import (
     aleatoric_uncertainty,
     epistemic_uncertainty,
 )
-from sb3_usdc.dsac.dsac import DSAC, _check_range
-from sb3_usdc.usdc.policies import AttentionPolicy, MlpPolicy, MultiInputPolicy
+from sb3_usdc.common.utils import check_integer, check_range
+from sb3_usdc.dsac.dsac import DSAC
+from sb3_usdc.usdc.policies import AttentionPolicy, CnnPolicy, MlpPolicy, MultiInputPolicy
 
 TARGET_MODES = ("mean", "member")
 
@@ -63,10 +65,11 @@ class USDC(DSAC):
     :param train_freq: as SAC
     :param gradient_steps: as SAC
     :param action_noise: as SAC
-    :param replay_buffer_class: a :class:`~sb3_usdc.common.buffers.BootstrapReplayBuffer` (or Dict) subclass;
-        ``None`` picks the right one
+    :param replay_buffer_class: a :class:`~sb3_usdc.common.buffers.BootstrapReplayBuffer` (or NStep, or Dict)
+        subclass; ``None`` picks the right one
     :param replay_buffer_kwargs: as SAC; ``n_critics`` and ``bootstrap_prob`` are set from the arguments above
     :param optimize_memory_usage: as SAC
+    :param n_steps: as SAC: n-step returns (the :class:`~sb3_usdc.common.buffers.NStepBootstrapReplayBuffer`)
     :param ent_coef: as SAC
     :param target_update_interval: as SAC
     :param target_entropy: as SAC
@@ -76,6 +79,9 @@ class USDC(DSAC):
     :param stats_window_size: as SAC
     :param tensorboard_log: as SAC
     :param policy_kwargs: as SAC; ``n_critics``, ``n_quantiles`` and ``prior_scale`` are set from the arguments above
+        unless it holds them (SAC's spelling; it wins, with a warning where the two differ). New models get the
+        policy's ``new_model_kwargs`` where it leaves them unset: prior networks of ``prior_net_arch=[64, 64]``,
+        and a compact attention network for ``AttentionPolicy``
     :param verbose: as SAC
     :param seed: as SAC
     :param device: as SAC
@@ -84,9 +90,11 @@ class USDC(DSAC):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
         "MlpPolicy": MlpPolicy,
+        "CnnPolicy": CnnPolicy,
         "MultiInputPolicy": MultiInputPolicy,
         "AttentionPolicy": AttentionPolicy,
     }
+    bootstrapped: ClassVar[bool] = True
 
     def __init__(
         self,
@@ -113,6 +121,7 @@ class USDC(DSAC):
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
         optimize_memory_usage: bool = False,
+        n_steps: int = 1,
         ent_coef: str | float = "auto",
         target_update_interval: int = 1,
         target_entropy: str | float = "auto",
@@ -127,17 +136,18 @@ class USDC(DSAC):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
-        _check_range("cvar_beta", cvar_beta, 0.0, 1.0, low_open=True)
-        _check_range("prior_scale", prior_scale, 0.0, np.inf)
-        _check_range("bootstrap_prob", bootstrap_prob, 0.0, 1.0, low_open=True)
-        _check_range("uncertainty_buffer_size", uncertainty_buffer_size, 1, np.inf)
+        # resolved here (DSAC does it again, to the same values) because the replay buffer needs n_critics
+        policy_kwargs = self._policy_kwargs_with(
+            dict(policy_kwargs or {}), n_critics=n_critics, n_quantiles=n_quantiles, prior_scale=prior_scale
+        )
+        n_critics, prior_scale = policy_kwargs["n_critics"], policy_kwargs["prior_scale"]
+        check_integer("n_critics", n_critics, 1)
+        check_range("cvar_beta", cvar_beta, 0.0, 1.0, low_open=True)
+        check_range("prior_scale", prior_scale, 0.0, np.inf)
+        check_range("bootstrap_prob", bootstrap_prob, 0.0, 1.0, low_open=True)
+        check_integer("uncertainty_buffer_size", uncertainty_buffer_size, 1)
         if target_mode not in TARGET_MODES:
             raise ValueError(f"target_mode must be one of {TARGET_MODES}, got {target_mode!r}")
-        if replay_buffer_class is not None and not issubclass(replay_buffer_class, _BootstrapMasksMixin):
-            raise ValueError(
-                f"USDC needs a replay buffer with bootstrap masks (BootstrapReplayBuffer or DictBootstrapReplayBuffer), "
-                f"got {replay_buffer_class.__name__}"
-            )
         self.cvar_beta = float(cvar_beta)
         self.prior_scale = float(prior_scale)
         self.bootstrap_prob = float(bootstrap_prob)
@@ -145,9 +155,8 @@ class USDC(DSAC):
         self.target_mode = target_mode
         self.store_executed_action = store_executed_action
         self.uncertainty_tracker = UncertaintyTracker(self.uncertainty_buffer_size)
-        policy_kwargs = self._policy_kwargs_with(dict(policy_kwargs or {}), prior_scale=self.prior_scale)
         replay_buffer_kwargs = dict(replay_buffer_kwargs or {})
-        replay_buffer_kwargs.update(n_critics=int(n_critics), bootstrap_prob=self.bootstrap_prob)
+        replay_buffer_kwargs.update(n_critics=n_critics, bootstrap_prob=self.bootstrap_prob)
         super().__init__(
             policy,
             env,
@@ -166,6 +175,7 @@ class USDC(DSAC):
             replay_buffer_class=replay_buffer_class,
             replay_buffer_kwargs=replay_buffer_kwargs,
             optimize_memory_usage=optimize_memory_usage,
+            n_steps=n_steps,
             ent_coef=ent_coef,
             target_update_interval=target_update_interval,
             target_entropy=target_entropy,
@@ -183,10 +193,20 @@ class USDC(DSAC):
 
     def _setup_model(self) -> None:
         if self.replay_buffer_class is None:
-            # chosen here (not by SB3) so that the masks come with every sample; this also means no n-step buffer
-            is_dict = isinstance(self.observation_space, spaces.Dict)
-            self.replay_buffer_class = DictBootstrapReplayBuffer if is_dict else BootstrapReplayBuffer
-        super()._setup_model()
+            # chosen here (not by SB3) so that the masks come with every sample, as SB3 chooses its own buffers
+            if isinstance(self.observation_space, spaces.Dict):
+                assert self.n_steps == 1, "N-step returns are not supported for Dict observation spaces yet."
+                self.replay_buffer_class = DictBootstrapReplayBuffer
+            elif self.n_steps > 1:
+                self.replay_buffer_class = NStepBootstrapReplayBuffer
+                self.replay_buffer_kwargs.update(n_steps=self.n_steps, gamma=self.gamma)
+            else:
+                self.replay_buffer_class = BootstrapReplayBuffer
+        with warnings.catch_warnings():
+            if issubclass(self.replay_buffer_class, NStepBootstrapReplayBuffer):
+                # SB3 warns that n_steps is ignored by any replay buffer class it did not choose itself
+                warnings.filterwarnings("ignore", message=f"`n_steps={self.n_steps}` is ignored")
+            super()._setup_model()
 
     # --- E17 / E19 / E18 ---------------------------------------------------------------------------------
 
