@@ -107,6 +107,31 @@ def test_loading_the_other_algorithm_raises(tmp_path):
         USDC.load(tmp_path / "dsac")
 
 
+def test_models_saved_before_the_compact_defaults_load(tmp_path):
+    """A zip without the sizes new models write into policy_kwargs gets the class defaults: the layout of before."""
+    from stable_baselines3.common.save_util import load_from_zip_file, save_to_zip_file
+
+    old_layout = dict(
+        net_arch=[256, 256],
+        features_extractor_kwargs=dict(embed_dim=64, n_heads=4, features_dim=128),
+        prior_net_arch=[256, 256],
+    )
+    env = gym.make("Pendulum-v1")
+    env.observation_space = spaces.Box(-1.0, 1.0, (95,), np.float32)  # the intersection layout, never stepped
+    model = USDC("AttentionPolicy", env, n_critics=2, n_quantiles=4, buffer_size=10, policy_kwargs=old_layout)
+    model.save(tmp_path / "new")
+    data, params, variables = load_from_zip_file(tmp_path / "new")
+    for key in old_layout:
+        del data["policy_kwargs"][key]
+    save_to_zip_file(tmp_path / "old", data=data, params=params, pytorch_variables=variables)
+    loaded = USDC.load(tmp_path / "old")
+    assert loaded.critic.features_extractor.features_dim == 128 and loaded.critic.prior_net[0].out_features == 256
+    obs = np.random.default_rng(0).uniform(-1, 1, (4, 95)).astype(np.float32)
+    assert np.array_equal(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+    compact = USDC("AttentionPolicy", env, n_critics=2, n_quantiles=4, buffer_size=10)
+    assert compact.critic.features_extractor.features_dim == 64 and compact.critic.prior_net[0].out_features == 64
+
+
 def test_wrong_replay_buffer_and_action_space_raise():
     from stable_baselines3.common.buffers import ReplayBuffer
 

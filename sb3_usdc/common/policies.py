@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, ClassVar
 
 import torch as th
 from gymnasium import spaces
@@ -164,7 +164,9 @@ class QuantileEnsemblePolicy(SACPolicy):
     """
     SAC policy (squashed Gaussian actor) with a :class:`QuantileEnsembleCritic`.
 
-    Takes every :class:`~stable_baselines3.sac.policies.SACPolicy` parameter, plus:
+    Takes every :class:`~stable_baselines3.sac.policies.SACPolicy` parameter, plus the ones below. Without
+    ``optimizer_kwargs``, Adam runs as ``Adam(fused=True)``: the same update in one kernel for all parameter tensors
+    (three times faster than the per-tensor loop on CPU for the attention networks' 40 tensors).
 
     :param n_critics: ensemble size ``N``
     :param n_quantiles: quantiles per member ``N_q``
@@ -198,6 +200,8 @@ class QuantileEnsemblePolicy(SACPolicy):
         share_features_extractor: bool = False,
         prior_net_arch: list[int] | None = None,
     ):
+        if optimizer_kwargs is None and optimizer_class is th.optim.Adam:
+            optimizer_kwargs = dict(fused=True)
         # read by make_critic(), which SACPolicy.__init__ calls through _build()
         self.n_quantiles = n_quantiles
         self.prior_scale = prior_scale
@@ -220,6 +224,22 @@ class QuantileEnsemblePolicy(SACPolicy):
             n_critics=n_critics,
             share_features_extractor=share_features_extractor,
         )
+
+    #: hidden sizes of the fixed prior networks of new models (E16 leaves them open): a quarter of the default width
+    #: costs a tenth of the prior's time and separates unfamiliar inputs by sigma_EU as well (benchmarks/RESULTS.md)
+    new_model_prior_net_arch: ClassVar[list[int]] = [64, 64]
+
+    @classmethod
+    def new_model_kwargs(cls, policy_kwargs: dict[str, Any]) -> dict[str, Any]:
+        """
+        ``policy_kwargs`` completed with the sizes new models get where they differ from this class's defaults (which
+        stay those of models saved before, so that these load unchanged): DSAC and USDC call this when they are
+        created, and the result is saved with the model. Here: ``prior_net_arch`` (:attr:`new_model_prior_net_arch`).
+
+        :param policy_kwargs: the user's policy kwargs (not modified); whatever they set is kept
+        :return: a new dict
+        """
+        return {"prior_net_arch": list(cls.new_model_prior_net_arch), **policy_kwargs}
 
     def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> QuantileEnsembleCritic:  # type: ignore[override]
         critic_kwargs = self._update_features_extractor(self.critic_kwargs, features_extractor)
@@ -275,7 +295,28 @@ class AttentionQuantileEnsemblePolicy(QuantileEnsemblePolicy):
     :class:`QuantileEnsemblePolicy` with the 2-hop attention features extractor of the paper (IV-C, Fig. 3) for
     the flat intersection observation (:class:`~sb3_usdc.common.attention.IntersectionAttentionExtractor`).
 
+    The paper gives no sizes. New DSAC / USDC models get :attr:`compact_kwargs` (see :meth:`new_model_kwargs`);
+    the class defaults (``embed_dim=64``, ``n_heads=4``, ``features_dim=128``, ``net_arch=[256, 256]``) are the
+    layout of models saved before, which therefore load unchanged. The compact layout keeps the head size (16) and
+    halves everything else: a USDC gradient step (5 members x 32 quantiles, batch 256) takes about half the time.
     """
+
+    #: embedding size, attention heads and feature size of the extractor, and the heads of actor and critics, of new models
+    compact_kwargs: ClassVar[dict[str, Any]] = dict(
+        net_arch=[128, 128], features_extractor_kwargs=dict(embed_dim=32, n_heads=2, features_dim=64)
+    )
+
+    @classmethod
+    def new_model_kwargs(cls, policy_kwargs: dict[str, Any]) -> dict[str, Any]:
+        """:meth:`QuantileEnsemblePolicy.new_model_kwargs`, plus :attr:`compact_kwargs` for the paper's extractor."""
+        policy_kwargs = super().new_model_kwargs(policy_kwargs)
+        policy_kwargs.setdefault("net_arch", list(cls.compact_kwargs["net_arch"]))
+        if policy_kwargs.get("features_extractor_class", IntersectionAttentionExtractor) is IntersectionAttentionExtractor:
+            policy_kwargs["features_extractor_kwargs"] = {
+                **cls.compact_kwargs["features_extractor_kwargs"],
+                **(policy_kwargs.get("features_extractor_kwargs") or {}),
+            }
+        return policy_kwargs
 
     def __init__(
         self,

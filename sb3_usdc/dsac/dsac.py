@@ -59,7 +59,9 @@ class DSAC(SAC):
     :param stats_window_size: as SAC
     :param tensorboard_log: as SAC
     :param policy_kwargs: as SAC; ``n_critics`` and ``n_quantiles`` are set from the arguments above unless it holds
-        them (SAC's and TQC's spelling; it wins, with a warning where the two differ)
+        them (SAC's and TQC's spelling; it wins, with a warning where the two differ). New models get the sizes of
+        the policy's ``new_model_kwargs`` where it leaves them unset (``AttentionPolicy``: a compact attention
+        network)
     :param verbose: as SAC
     :param seed: as SAC
     :param device: as SAC
@@ -117,6 +119,9 @@ class DSAC(SAC):
         self.n_critics = int(policy_kwargs["n_critics"])
         self.n_quantiles = int(policy_kwargs["n_quantiles"])
         self.huber_kappa = float(huber_kappa)
+        policy_class = self.policy_aliases.get(policy, policy) if isinstance(policy, str) else policy
+        if isinstance(policy_class, type) and issubclass(policy_class, QuantileEnsemblePolicy):
+            policy_kwargs = policy_class.new_model_kwargs(policy_kwargs)
         super().__init__(
             policy,
             env,
