@@ -3,7 +3,9 @@ Training cost per environment step and per gradient update on the intersection, 
 
 For each configuration: a fresh model collects ``--steps`` environment steps (random actions before
 ``learning_starts``, so no update runs) through ``learn()`` with the safety filter where the method has one, then
-``model.train`` is timed over ``--updates`` gradient steps on that data. One torch thread (as the long runs use).
+``model.train`` is timed over ``--updates`` gradient steps on that data, then ``learn()`` goes on for
+``--learn-steps`` steps with one update per step (the policy acting, the filter and the updates together: the
+steps/s of a long run). One torch thread (as the long runs use).
 
 Usage::
 
@@ -35,37 +37,51 @@ CONFIGS = {
 }
 
 
-def measure(name: str, steps: int, updates: int) -> tuple[float, float]:
-    """Milliseconds per environment step (acting included) and per gradient update of configuration ``name``."""
+def measure(name: str, steps: int, updates: int, learn_steps: int) -> tuple[float, float, float]:
+    """
+    Milliseconds per environment step (acting included) and per gradient update of configuration ``name``, and
+    environment steps per second through ``learn()`` at one update per step.
+    """
     algo, policy, with_filter, policy_kwargs, kwargs, batch_size = CONFIGS[name]
     env = gym.make(ENV_ID)
     if with_filter:
         env = HOCBFSafetyFilter(env, mode="usdc")
     model = algo(policy, env, learning_starts=steps, batch_size=batch_size, policy_kwargs=policy_kwargs, seed=0, **kwargs)
     start = time.perf_counter()
-    model.learn(steps, callback=SafetyFilterCallback() if with_filter else None)
+    callback = SafetyFilterCallback() if with_filter else None
+    model.learn(steps, callback=callback)
     per_step = (time.perf_counter() - start) / steps
     model.train(2, batch_size)  # warm-up
     start = time.perf_counter()
     model.train(updates, batch_size)
-    return 1e3 * per_step, 1e3 * (time.perf_counter() - start) / updates
+    per_update = (time.perf_counter() - start) / updates
+    start = time.perf_counter()
+    model.learn(learn_steps, callback=callback, reset_num_timesteps=False)  # past learning_starts: updates run
+    return 1e3 * per_step, 1e3 * per_update, learn_steps / (time.perf_counter() - start)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=400)
     parser.add_argument("--updates", type=int, default=20)
+    parser.add_argument("--learn-steps", type=int, default=200)
     parser.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
     args = parser.parse_args()
     th.set_num_threads(1)
     register_envs()
-    print("| configuration | batch | env step + act (ms) | update (ms) | 100k steps at 1 / 0.5 updates per step (h) |")
-    print("|---|---|---|---|---|")
+    print(
+        "| configuration | batch | env step + act (ms) | update (ms) | 100k steps at 1 / 0.5 updates per step (h) "
+        "| learn() at 1 update per step (steps/s) |"
+    )
+    print("|---|---|---|---|---|---|")
     for name in args.configs:
-        step_ms, update_ms = measure(name, args.steps, args.updates)
+        step_ms, update_ms, learn_rate = measure(name, args.steps, args.updates, args.learn_steps)
         hours = [1e5 * (step_ms + ratio * update_ms) / 3.6e6 for ratio in (1.0, 0.5)]
         batch = CONFIGS[name][5]
-        print(f"| {name} | {batch} | {step_ms:.1f} | {update_ms:.1f} | {hours[0]:.1f} / {hours[1]:.1f} |", flush=True)
+        print(
+            f"| {name} | {batch} | {step_ms:.1f} | {update_ms:.1f} | {hours[0]:.1f} / {hours[1]:.1f} | {learn_rate:.1f} |",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":
