@@ -134,6 +134,12 @@ def test_masked_softmax_is_the_softmax_over_valid_entries():
     assert th.equal(weights[~mask.expand_as(weights)], th.zeros(int((~mask.expand_as(weights)).sum())))
     # masked scores of any size, inf included, change nothing
     assert th.equal(masked_softmax(scores.masked_fill(~mask, float("inf")), mask), weights)
+    # the softmax's gradient (masked entries get none)
+    scores = (scores / 10.0).double().requires_grad_()
+    grad_output = th.randn_like(scores)
+    (grad,) = th.autograd.grad(masked_softmax(scores, mask), scores, grad_output)
+    (expected,) = th.autograd.grad(scores.masked_fill(~mask, float("-inf")).softmax(dim=-1), scores, grad_output)
+    assert th.allclose(grad, expected, atol=1e-12, rtol=0)
 
 
 def test_single_query_attention_folds_the_projections():

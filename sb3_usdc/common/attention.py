@@ -61,6 +61,28 @@ def cosine_positional_encoding(n_positions: int, dim: int) -> th.Tensor:
 _MIN_EXPONENT = -80.0
 
 
+class _MaskedSoftmax(th.autograd.Function):
+    """
+    Forward and backward of :func:`masked_softmax` in a few in-place passes: the backward pass is the softmax's own,
+    ``w * (g - sum(g * w))``, from the saved weights (autograd of the composite form takes twice as long).
+    """
+
+    @staticmethod
+    def forward(ctx, scores: th.Tensor, mask: th.Tensor) -> th.Tensor:  # type: ignore[override]
+        # the max over the valid entries: the shift cancels out of the softmax
+        shift = scores.masked_fill(~mask, float("-inf")).amax(dim=-1, keepdim=True)
+        weights = (scores - shift).clamp_(_MIN_EXPONENT, 0.0).exp_().mul_(mask)
+        weights = weights.div_(weights.sum(dim=-1, keepdim=True))
+        ctx.save_for_backward(weights)
+        return weights
+
+    @staticmethod
+    def backward(ctx, grad_output: th.Tensor):  # type: ignore[override]
+        (weights,) = ctx.saved_tensors
+        grad = grad_output * weights
+        return grad.sub_(weights * grad.sum(dim=-1, keepdim=True)), None
+
+
 def masked_softmax(scores: th.Tensor, mask: th.Tensor) -> th.Tensor:
     """
     Softmax over the last dimension, restricted to the entries where ``mask`` is True (the others get exactly 0).
@@ -74,10 +96,7 @@ def masked_softmax(scores: th.Tensor, mask: th.Tensor) -> th.Tensor:
     :param mask: bool, broadcastable to ``scores``, True where the entry takes part
     :return: weights, shape (..., n), summing to 1 over the valid entries of each row
     """
-    # the shift cancels out of the softmax, so it needs no gradient
-    shift = scores.detach().masked_fill(~mask, float("-inf")).amax(dim=-1, keepdim=True)
-    weights = (scores - shift).clamp(_MIN_EXPONENT, 0.0).exp() * mask
-    return weights / weights.sum(dim=-1, keepdim=True)
+    return _MaskedSoftmax.apply(scores, mask)
 
 
 class MaskedMultiHeadAttention(nn.Module):
