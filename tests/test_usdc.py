@@ -80,6 +80,9 @@ def test_sac_spelling_of_the_critic_count_is_accepted():
     with pytest.warns(UserWarning, match=r"policy_kwargs\['n_critics'\]=1 overrides n_critics=5"):
         model = USDC("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(n_critics=1), buffer_size=100)
     assert model.n_critics == model.critic.n_critics == model.replay_buffer.masks.shape[-1] == 1
+    with pytest.warns(UserWarning) as record:
+        USDC("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(n_quantiles=8), buffer_size=100)
+    assert len(record) == 1  # once, not again by DSAC
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the same values in both places: no warning
         dsac = DSAC("MlpPolicy", "Pendulum-v1", n_quantiles=8, policy_kwargs=dict(n_critics=2, n_quantiles=8), buffer_size=100)

@@ -140,7 +140,7 @@ class USDC(DSAC):
         policy_kwargs = self._policy_kwargs_with(
             dict(policy_kwargs or {}), n_critics=n_critics, n_quantiles=n_quantiles, prior_scale=prior_scale
         )
-        n_critics, prior_scale = policy_kwargs["n_critics"], policy_kwargs["prior_scale"]
+        n_critics, n_quantiles, prior_scale = (policy_kwargs[key] for key in ("n_critics", "n_quantiles", "prior_scale"))
         check_integer("n_critics", n_critics, 1)
         check_range("cvar_beta", cvar_beta, 0.0, 1.0, low_open=True)
         check_range("prior_scale", prior_scale, 0.0, np.inf)
