@@ -148,3 +148,18 @@ def test_register_with_an_unknown_rl_zoo3_layout_warns_and_changes_nothing(monke
     monkeypatch.setitem(sys.modules, "rl_zoo3.utils", types.SimpleNamespace())  # no ALGOS
     with pytest.warns(RuntimeWarning, match="AttributeError"):
         register()
+
+
+def test_import_hook_never_breaks_rl_zoo3(tmp_path):
+    """Whatever fails while registering, ``import rl_zoo3`` works (with a RuntimeWarning), in a fresh interpreter."""
+    script = (
+        "import warnings, sb3_usdc_zoo_hook, sb3_usdc.zoo\n"
+        "def broken(): raise ImportError('simulated')\n"
+        "sb3_usdc.zoo.register = broken\n"
+        "with warnings.catch_warnings(record=True) as caught:\n"
+        "    warnings.simplefilter('always')\n"
+        "    import rl_zoo3.utils\n"
+        "assert 'usdc' not in rl_zoo3.utils.ALGOS\n"
+        "assert any('could not register' in str(w.message) for w in caught), caught\n"
+    )
+    run(["-c", script], cwd=tmp_path)
