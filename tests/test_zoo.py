@@ -130,3 +130,36 @@ def test_rl_zoo3_intersection_with_safety_filter_train_eval_enjoy(tmp_path):
     out = run(["-m", "rl_zoo3.enjoy", "--algo", "usdc", "--env", env_id, "-f", str(logs), "--exp-id", "1", "-n", "30",
                "--no-render"], tmp_path)  # fmt: skip
     assert "Traceback" not in out
+
+
+def test_register_with_an_unknown_rl_zoo3_layout_warns_and_changes_nothing(monkeypatch):
+    import types
+
+    from sb3_usdc.zoo import register
+
+    algos: dict = {}
+    monkeypatch.setitem(sys.modules, "rl_zoo3.utils", types.SimpleNamespace(ALGOS=algos))
+    monkeypatch.setitem(
+        sys.modules, "rl_zoo3.hyperparams_opt", types.SimpleNamespace(HYPERPARAMS_SAMPLER={}, HYPERPARAMS_CONVERTER={})
+    )
+    with pytest.warns(RuntimeWarning, match="could not register"):
+        register()  # no SAC converter to copy
+    assert algos == {}
+    monkeypatch.setitem(sys.modules, "rl_zoo3.utils", types.SimpleNamespace())  # no ALGOS
+    with pytest.warns(RuntimeWarning, match="AttributeError"):
+        register()
+
+
+def test_import_hook_never_breaks_rl_zoo3(tmp_path):
+    """Whatever fails while registering, ``import rl_zoo3`` works (with a RuntimeWarning), in a fresh interpreter."""
+    script = (
+        "import warnings, sb3_usdc_zoo_hook, sb3_usdc.zoo\n"
+        "def broken(): raise ImportError('simulated')\n"
+        "sb3_usdc.zoo.register = broken\n"
+        "with warnings.catch_warnings(record=True) as caught:\n"
+        "    warnings.simplefilter('always')\n"
+        "    import rl_zoo3.utils\n"
+        "assert 'usdc' not in rl_zoo3.utils.ALGOS\n"
+        "assert any('could not register' in str(w.message) for w in caught), caught\n"
+    )
+    run(["-c", script], cwd=tmp_path)
