@@ -7,7 +7,7 @@ Yardsticks of the intersection environment (issue "a fair, solvable intersection
 * ``stopped``: a lane follower that stops and stays at the stop line, halfway through the box or 8 m into the exit
   lane (``LaneFollower(stop_at=...)``), random tasks: share of episodes in which the stopped ego is hit.
 * ``drivers``: the rule-based expert, a never-yielding lane follower (8 m/s) and uniform random actions on each task:
-  SR / FR / CR, mean return by outcome, and the expert's failures by cause (``hit while stopped``: ego speed below
+  SR / FR / CR, mean return by outcome, and failures by cause (``off road``; ``hit while stopped``: ego speed below
   0.5 m/s at the collision; ``at spawn``: in the first second; ``blocked junction``: frozen with a crashed vehicle in
   or near the box; ``no gap``: frozen otherwise; ``own mistake``: any other collision).
 
@@ -107,6 +107,8 @@ def stopped(episodes: int, seed: int, policy_frequency: int) -> dict:
 
 def failure_cause(info: dict, base) -> str:
     if info["crashed"]:
+        if info["offroad"]:
+            return "off road"
         if info["speed"] < 0.5:
             return "hit while stopped"
         return "at spawn" if base.time <= 1.0 else "own mistake"
