@@ -6,7 +6,7 @@ Usage (``PYTHONPATH=.`` measures this checkout: otherwise ``sys.path`` starts at
 ``sb3_usdc`` is imported, whichever tree it points to; the first line printed names the one measured)::
 
     PYTHONPATH=. python benchmarks/env_speed.py [--steps 150] [--rounds 5] [--policy-frequencies 5 10] \
-        [--simulation-frequency 10]
+        [--simulation-frequency 10] [--traffic-models junction highway-env]
 
 Every environment is stepped for ``--steps`` control steps with seeded random actions, resetting (seeded) when an
 episode ends (reset time is included since training pays it too); the environments take turns in ``--rounds``
@@ -78,6 +78,9 @@ def main() -> None:
     parser.add_argument("--simulation-frequency", type=int, default=10, help="of sb3_usdc/Intersection-v0")
     parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds the steps are split into")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--traffic-models", nargs="+", default=["junction", "highway-env"], help="traffic_model values to measure"
+    )
     args = parser.parse_args()
     register_envs()
     warnings.filterwarnings("ignore", message=".*out of date.*")
@@ -89,28 +92,31 @@ def main() -> None:
                 gym.make("intersection-v1", config={"policy_frequency": policy_frequency}), args.seed, continuous=False
             )
         }
-        for fast in (False, True):
-            config = {
-                "fast_paths": fast,
-                "policy_frequency": policy_frequency,
-                "simulation_frequency": args.simulation_frequency,
-            }
-            name = f"`sb3_usdc/Intersection-v0` {'fast' if fast else 'plain'} paths"
-            runners[name] = Runner(gym.make(ENV_ID, config=config), args.seed, continuous=True)
+        for traffic in args.traffic_models:
+            for fast in (False, True):
+                config = {
+                    "fast_paths": fast,
+                    "policy_frequency": policy_frequency,
+                    "simulation_frequency": args.simulation_frequency,
+                    "traffic_model": traffic,
+                }
+                name = f"`sb3_usdc/Intersection-v0` {traffic} traffic, {'fast' if fast else 'plain'} paths"
+                runners[name] = Runner(gym.make(ENV_ID, config=config), args.seed, continuous=True)
         # Interleave the environments in rounds so that load changes on a shared machine hit them alike
         for _ in range(args.rounds):
             for runner in runners.values():
                 runner.run(args.steps // args.rounds)
-        plain = runners["`sb3_usdc/Intersection-v0` plain paths"].speed
         for name, runner in runners.items():
             simulation_frequency = runner.env.unwrapped.config["simulation_frequency"]
-            ratio = None if name.startswith("stock") else runner.speed / plain
+            traffic = runner.env.unwrapped.config.get("traffic_model")
+            plain = runners.get(f"`sb3_usdc/Intersection-v0` {traffic} traffic, plain paths")
+            ratio = None if name.startswith("stock") else runner.speed / plain.speed
             rows.append((name, policy_frequency, simulation_frequency, runner.speed, runner.mean_vehicles, ratio))
 
     fast = "fast paths available" if fast_paths_available() else "fast paths fall back to the stock paths"
     print(f"sb3_usdc from {Path(sb3_usdc.__file__).parent}, highway-env {importlib.metadata.version('highway-env')} ({fast})")
     print(f"steps per environment: {args.steps} in {args.rounds} interleaved rounds, seed {args.seed}\n")
-    print("| environment | policy Hz | simulation Hz | mean vehicles | steps/s | fast / plain |")
+    print("| environment | policy Hz | simulation Hz | mean vehicles | steps/s | fast / plain (same traffic) |")
     print("|---|---|---|---|---|---|")
     for name, policy_frequency, simulation_frequency, speed, count, ratio in rows:
         ratio_text = "" if ratio is None else f"{ratio:.1f}x"

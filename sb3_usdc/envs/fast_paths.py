@@ -20,7 +20,9 @@ primitives in the same order (upstream names relative to ``highway_env``):
   ``vehicle.kinematics.Vehicle.predict_trajectory_constant_speed``);
 * ``FastIntersectionIDMVehicle.act``: ``vehicle.behavior.IDMVehicle.act``;
 * ``FastIntersectionIDMVehicle.steering_control``: ``vehicle.controller.ControlledVehicle.steering_control``;
-* ``FastIntersectionIDMVehicle.acceleration``: ``vehicle.behavior.IDMVehicle.acceleration``.
+* ``FastIntersectionIDMVehicle.acceleration``: ``vehicle.behavior.IDMVehicle.acceleration``;
+* ``FastJunctionIDMVehicle.steering_control``: the same ``ControlledVehicle.steering_control`` (the junction traffic
+  model of ``traffic.py``, whose own IDM is not a highway-env copy).
 
 A re-implementation is only exact against the code it mirrors, so :func:`fast_paths_available` checks the installed
 highway-env version at run time: for any version outside :data:`MIRRORED_VERSIONS` the environment warns once and runs
@@ -43,6 +45,7 @@ from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Landmark
 
 from sb3_usdc.envs.road import IntersectionRoad
+from sb3_usdc.envs.traffic import JunctionIDMVehicle
 from sb3_usdc.envs.vehicles import IntersectionIDMVehicle, _clip
 
 MIRRORED_VERSIONS = ("1.12.1", "1.12.2")
@@ -367,3 +370,13 @@ class FastIntersectionIDMVehicle(IntersectionIDMVehicle):
             gap_ratio = self.desired_gap(ego_vehicle, front_vehicle) / utils.not_zero(d)
             acceleration -= self.COMFORT_ACC_MAX * np.power(gap_ratio, 2)
         return acceleration
+
+
+class FastJunctionIDMVehicle(JunctionIDMVehicle):
+    """
+    :class:`~sb3_usdc.envs.traffic.JunctionIDMVehicle` with the lane-keeping controller of
+    :class:`FastIntersectionIDMVehicle` (highway-env's ``ControlledVehicle.steering_control`` without scalar
+    ``np.clip`` calls: the same values). Used by the fast paths.
+    """
+
+    steering_control = FastIntersectionIDMVehicle.steering_control

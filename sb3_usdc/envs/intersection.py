@@ -19,7 +19,13 @@ from highway_env.road.road import RoadNetwork
 from highway_env.vehicle.graphics import VehicleGraphics
 from highway_env.vehicle.kinematics import Vehicle
 
-from sb3_usdc.envs.fast_paths import FastIntersectionIDMVehicle, FastIntersectionRoad, FastRoadNetwork, fast_paths_available
+from sb3_usdc.envs.fast_paths import (
+    FastIntersectionIDMVehicle,
+    FastIntersectionRoad,
+    FastJunctionIDMVehicle,
+    FastRoadNetwork,
+    fast_paths_available,
+)
 from sb3_usdc.envs.junction import JunctionMap
 from sb3_usdc.envs.layout import ObservationLayout
 from sb3_usdc.envs.road import (
@@ -540,9 +546,8 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
             vehicle_type = JunctionIDMVehicle
         else:
             vehicle_type = IntersectionIDMVehicle
-        if self.use_fast_paths and vehicle_type is IntersectionIDMVehicle:
-            vehicle_type = FastIntersectionIDMVehicle
-        return vehicle_type
+        fast = {IntersectionIDMVehicle: FastIntersectionIDMVehicle, JunctionIDMVehicle: FastJunctionIDMVehicle}
+        return fast.get(vehicle_type, vehicle_type) if self.use_fast_paths else vehicle_type
 
     def _clear_vehicles(self) -> None:
         """
