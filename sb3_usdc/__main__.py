@@ -30,8 +30,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--episodes", type=int, default=10, help="test episodes per task (10 Hz)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("runs/usdc_intersection.zip"), help="where to save the model")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads (default 1: small networks gain little from more, and extra threads spin against other "
+        "processes on a loaded machine; use more only on idle cores)",
+    )
     args = parser.parse_args(argv)
-    th.set_num_threads(2)
+    th.set_num_threads(args.threads)
     register_envs()
 
     env = HOCBFSafetyFilter(Monitor(gym.make(ENV_ID, config={"task": "random", "policy_frequency": 5})), mode="usdc")
