@@ -88,20 +88,35 @@ def outcome(info: dict) -> str:
 
 
 def stopped(episodes: int, seed: int, policy_frequency: int) -> dict:
-    """Share of episodes in which an ego stopped at each place is hit."""
+    """
+    Share of episodes in which an ego stopped at each place is hit once it has stopped there.
+
+    The lane follower drives there without yielding, so some episodes end in a collision on the way (``crashed
+    before``); ``hit_rate`` counts the collisions after the ego stood still (below 0.5 m/s) within 2 m of its stop
+    place, over the episodes in which it got there (``reached``).
+    """
     results = {}
     for place in LaneFollower.STOP_PLACES:
         env = make({"policy_frequency": policy_frequency})
         driver = LaneFollower(env, stop_at=place)
-        hits = 0
+        reached = hit = before = 0
         for episode in range(episodes):
             obs, _ = env.reset(seed=seed + episode)
-            done = False
+            stood, done = False, False
             while not done:
                 obs, _, terminated, truncated, info = env.step(driver.predict(obs)[0])
                 done = terminated or truncated
-            hits += bool(info["crashed"])
-        results[place] = {"episodes": episodes, "hit": hits, "hit_rate": hits / episodes}
+                stood |= info["speed"] < 0.5 and abs(driver.stop_arc() - driver.ego_arc()) < 2.0
+            reached += stood
+            hit += bool(info["crashed"] and stood)
+            before += bool(info["crashed"] and not stood)
+        results[place] = {
+            "episodes": episodes,
+            "reached": reached,
+            "hit": hit,
+            "hit_rate": hit / max(reached, 1),
+            "crashed_before": before,
+        }
     return results
 
 

@@ -40,7 +40,7 @@ from sb3_usdc.envs.road import (
     rotation,
     route_for,
 )
-from sb3_usdc.envs.traffic import JunctionIDMVehicle, JunctionTraffic
+from sb3_usdc.envs.traffic import CIRCLE_OFFSETS, CIRCLE_RADIUS, JunctionIDMVehicle, JunctionTraffic
 from sb3_usdc.envs.vehicles import DynamicBicycleVehicle, IntersectionIDMVehicle, KinematicBicycleVehicle
 from sb3_usdc.safety.scene import Scene
 
@@ -69,9 +69,6 @@ Q_WEIGHTS = np.array([400.0, 400.0, 30.0, 30.0, 2.0, 0.5])
 R_U_WEIGHTS = np.array([0.05, 0.02])
 R_DELTA_WEIGHTS = np.array([0.2, 0.3])
 
-# Three equal circles covering the 5 m x 2 m rectangle: centres at -L/3, 0, +L/3 from its centre
-CIRCLE_OFFSETS = np.array([-1.0, 0.0, 1.0]) * Vehicle.LENGTH / 3
-CIRCLE_RADIUS = float(np.hypot(Vehicle.LENGTH / 6, Vehicle.WIDTH / 2))
 
 EGO_ARM = 0
 POLYLINE_STEP = 0.5  # sampling of the reference lines (m)

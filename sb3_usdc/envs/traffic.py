@@ -10,9 +10,13 @@ nearest thing ahead of it on its own route:
   :data:`PREDICTION_TIMES` ("about to occupy"), as stopped obstacles. When two vehicles block each other, the one that
   would reach the other later yields.
 * **Right of way**: a vehicle that has not entered the box and can still stop before it stops at its stop line while
-  a foe with the right of way (higher priority of its box lane, already in the box, or equal priority and earlier)
-  would occupy their conflict zone (``junction.JunctionMap``) within :data:`YIELD_MARGIN` of its own occupancy,
-  estimated with :func:`junction.travel_time`. Once in the box (or unable to stop) it is committed and keeps going.
+  a foe with the right of way (higher priority of its box lane, equal priority and earlier, or a surrounding vehicle
+  already committed) would occupy their conflict zone (``junction.JunctionMap``) within :data:`YIELD_MARGIN` of its
+  own occupancy, estimated with :func:`junction.travel_time` (:func:`zone_conflict`). Once in the box (or unable to
+  stop) it is committed and keeps going.
+* **The ego** is an obstacle and a foe, never commanded: it is predicted in the box and treated as committed only
+  while slow (:data:`UNEXPECTED_SPEED`), and drivers brake for it only :data:`REACTION_TIME` after it appears in
+  their way, so an ego that forces its way without the right of way is not given way.
 
 :class:`JunctionIDMVehicle` follows its route with highway-env's lane-keeping controller and the IDM with that
 leader (gap from its front bumper), never reverses, and changes no lanes (its route fixes them).
@@ -28,8 +32,9 @@ from sb3_usdc.envs.road import SPEED_LIMIT
 from sb3_usdc.envs.vehicles import IntersectionIDMVehicle
 
 CIRCLE_OFFSETS = np.array([-1.0, 0.0, 1.0]) * Vehicle.LENGTH / 3
-"""Three equal circles covering a 5 m x 2 m vehicle, offsets from its centre along the heading (m)."""
+"""Three equal circles covering a 5 m x 2 m vehicle (the smallest such), offsets from its centre along the heading (m)."""
 CIRCLE_RADIUS = float(np.hypot(Vehicle.LENGTH / 6, Vehicle.WIDTH / 2))
+"""Their radius (m)."""
 PATH_HALF_WIDTH = Vehicle.WIDTH / 2 + CIRCLE_RADIUS + 0.2
 """A circle centre closer than this to a vehicle's path is on its path (m): half its width, the radius, 0.2 m."""
 PREDICTION_TIMES = (0.5, 1.0, 1.5)
