@@ -87,36 +87,33 @@ def outcome(info: dict) -> str:
     return "success" if info["arrived"] else ("collision" if info["crashed"] else "frozen")
 
 
-def stopped(episodes: int, seed: int, policy_frequency: int) -> dict:
+def stopped(episodes: int, seed: int, policy_frequency: int, settle: float = 2.0) -> dict:
     """
-    Share of episodes in which an ego stopped at each place is hit once it has stopped there.
+    Share of episodes in which an ego standing still at each place is hit.
 
     The lane follower drives there without yielding, so some episodes end in a collision on the way (``crashed
-    before``); ``hit_rate`` counts the collisions after the ego stood still (below 0.5 m/s) within 2 m of its stop
-    place, over the episodes in which it got there (``reached``).
+    before``) or while it brakes in front of traffic or within ``settle`` seconds of standing still (``hit while
+    stopping``: it cut in and braked); ``hit_rate`` counts the collisions after it has stood still (below 0.5 m/s,
+    within 2 m of its stop place) for ``settle`` seconds, over the episodes in which it did (``stood``).
     """
     results = {}
     for place in LaneFollower.STOP_PLACES:
         env = make({"policy_frequency": policy_frequency})
         driver = LaneFollower(env, stop_at=place)
-        reached = hit = before = 0
+        counts = Counter()
         for episode in range(episodes):
             obs, _ = env.reset(seed=seed + episode)
-            stood, done = False, False
+            still, done = 0.0, False
             while not done:
                 obs, _, terminated, truncated, info = env.step(driver.predict(obs)[0])
                 done = terminated or truncated
-                stood |= info["speed"] < 0.5 and abs(driver.stop_arc() - driver.ego_arc()) < 2.0
-            reached += stood
-            hit += bool(info["crashed"] and stood)
-            before += bool(info["crashed"] and not stood)
-        results[place] = {
-            "episodes": episodes,
-            "reached": reached,
-            "hit": hit,
-            "hit_rate": hit / max(reached, 1),
-            "crashed_before": before,
-        }
+                at_place = info["speed"] < 0.5 and abs(driver.stop_arc() - driver.ego_arc()) < 2.0
+                still = still + 1.0 / policy_frequency if at_place else 0.0
+            stood = still >= settle or (not info["crashed"] and still > 0.0)
+            counts["stood"] += stood
+            if info["crashed"]:
+                counts["hit" if stood else ("hit while stopping" if still > 0.0 else "crashed before")] += 1
+        results[place] = {"episodes": episodes, **counts, "hit_rate": counts["hit"] / max(counts["stood"], 1)}
     return results
 
 
