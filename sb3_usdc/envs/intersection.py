@@ -744,9 +744,11 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
         Obstacles: three circles (radius :data:`CIRCLE_RADIUS`) per surrounding vehicle within
         ``perception_distance``, with the velocity over ground of each circle centre. Boundary points: for every kerb
         element (8 straight kerbs, 4 corner arcs) its closest point to each ego circle centre, kept when within
-        ``boundary_radius``.
+        ``boundary_radius``. Path: the centre line of the ego's route (``junction.RoutePath``) and the arc length of its
+        box entry (stop line), for the filter's path rows.
         """
         ego = self.vehicle
+        path = self.junction.paths[ego.route_key]
         m = self._measurements
         near = [
             i
@@ -765,4 +767,6 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
             action_low=self.action_low,
             action_high=self.action_high,
             dt=self.dt,
+            path_points=path.points,
+            path_box_entry=path.box_entry,
         )

@@ -18,6 +18,9 @@ Conventions (SI units, world frame, angles in radians):
 * ``action_low`` / ``action_high`` are the physical bounds ``[a_lon (m/s^2), delta_f (rad)]`` that
   the normalised action ``[-1, 1]^2`` maps to linearly.
 * ``dt`` is the real duration of one control step (s), i.e. ``1 / policy_frequency``.
+* ``path_points`` (optional) is the centre line of the ego's route as a polyline, and ``path_box_entry`` the arc
+  length along it (from its first point) of the junction box entry (the stop line); the path rows of the filter
+  (``constraints="path"``) measure distances along it. Without a path they use the straight line along the heading.
 """
 
 from __future__ import annotations
@@ -44,6 +47,8 @@ class Scene:
     :param action_low: physical lower bounds ``[a_lon, delta_f]``, shape (2,)
     :param action_high: physical upper bounds ``[a_lon, delta_f]``, shape (2,)
     :param dt: duration of one control step (s)
+    :param path_points: the ego route's centre line, shape (P, 2) with P = 0 (none) or P >= 2
+    :param path_box_entry: arc length of the box entry along ``path_points`` (m), None: no box
     :raises ValueError: for arrays of the wrong shape or with non-finite entries, obstacle arrays of different
         lengths, a non-positive (or non-finite) wheelbase, radius or ``dt``, ``action_low >= action_high`` or steering
         bounds outside ``(-pi/2, pi/2)``
@@ -60,6 +65,8 @@ class Scene:
     action_low: np.ndarray = field(default_factory=lambda: np.array([-5.0, -np.pi / 4]))
     action_high: np.ndarray = field(default_factory=lambda: np.array([3.0, np.pi / 4]))
     dt: float = 0.2
+    path_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    path_box_entry: float | None = None
 
     def __post_init__(self) -> None:
         def as_array(name: str, shape: tuple[int | None, ...]) -> None:
@@ -78,6 +85,11 @@ class Scene:
         as_array("boundary_points", (None, 2))
         as_array("action_low", (2,))
         as_array("action_high", (2,))
+        as_array("path_points", (None, 2))
+        if len(self.path_points) == 1:
+            raise ValueError("Scene.path_points must hold no point or at least 2")
+        if self.path_box_entry is not None and not math.isfinite(self.path_box_entry):
+            raise ValueError(f"Scene.path_box_entry must be finite or None, got {self.path_box_entry}")
         n_obstacles = len(self.obstacle_centers)
         if len(self.obstacle_radii) != n_obstacles or len(self.obstacle_velocities) != n_obstacles:
             raise ValueError(
