@@ -39,9 +39,11 @@ import numpy as np
 
 from sb3_usdc.safety.constraints import ROAD_MODELS, TTCBFRows, normalize_rows, row_violation, select_pairs, ttcbf_rows
 from sb3_usdc.safety.cvxpy_backend import CvxpyQP
+from sb3_usdc.safety.path_rows import PathRows
 from sb3_usdc.safety.qp import BACKENDS, FEASIBILITY_TOL, ExactSoftQP, QPSolution, make_backend
 from sb3_usdc.safety.scene import Scene
 
+CONSTRAINT_SETS = ("paper", "path")
 MARGIN_FORMS = ("multiplicative", "additive")
 SOFT_STEERINGS = ("road", "rl")
 STAGES = ("none", "hard", "relaxed", "soft", "emergency")
@@ -212,7 +214,11 @@ class SafetyFilter:
     """
     Uncertainty-embedded HOCBF safety filter (paper section III-B) on a :class:`~sb3_usdc.safety.scene.Scene`.
 
-    :param n_obstacles: ``N``, obstacle circles constrained (each against the 3 ego circles)
+    :param constraints: the obstacle rows: ``"paper"`` (E24-E27: the ``N`` nearest obstacle circles against the
+        three ego circles, decay ``decay``) or ``"path"`` (ours, not in the paper: braking-feasibility barriers along
+        the ego's path for the obstacles that will occupy it, :class:`~sb3_usdc.safety.path_rows.PathRows`). The
+        road rows are the paper's in both.
+    :param n_obstacles: ``N``, obstacle circles constrained (each against the 3 ego circles; ``"paper"`` only)
     :param n_boundary: ``M``, (ego circle, boundary point) pairs constrained
     :param decay: ``lambda`` of the class-K function ``alpha(h) = lambda * h`` (E11: ``0 < lambda <= 1``)
     :param gamma: ``Gamma`` of E25 (m^2 / s^3): the plain margin is ``Gamma * dt^3``
@@ -231,10 +237,12 @@ class SafetyFilter:
     :param soft_steering: steering of the ``soft`` and ``emergency`` stages: ``"road"`` (u_RL's where it meets the
         road rows, else the nearest that does) or ``"rl"`` (always u_RL's, as before the road option existed)
     :param tol: acceptance tolerance on normalised rows and on the box
+    :param path_rows: settings of the path rows (``constraints="path"``; None: the defaults of ``PathRows``)
     """
 
     def __init__(
         self,
+        constraints: str = "paper",
         n_obstacles: int = 6,
         n_boundary: int = 8,
         decay: float = 0.1,
@@ -249,7 +257,10 @@ class SafetyFilter:
         max_lateral_acceleration: float | None = 4.0,
         soft_steering: str = "road",
         tol: float = 1e-6,
+        path_rows: PathRows | None = None,
     ):
+        if constraints not in CONSTRAINT_SETS:
+            raise ValueError(f"Unknown constraint set {constraints!r}, expected one of {CONSTRAINT_SETS}")
         if backend not in BACKENDS:
             raise ValueError(f"Unknown QP back-end {backend!r}, expected one of {BACKENDS}")
         if road_model not in ROAD_MODELS:
@@ -269,6 +280,8 @@ class SafetyFilter:
                 raise ValueError(f"{name} must be finite and >= 0, got {value}")
         if n_linearizations < 1:
             raise ValueError(f"n_linearizations must be >= 1, got {n_linearizations}")
+        self.constraints = constraints
+        self.path_rows = PathRows() if path_rows is None else path_rows
         self.n_obstacles = n_obstacles
         self.n_boundary = n_boundary
         self.decay = decay
@@ -279,7 +292,7 @@ class SafetyFilter:
         self.road_model = road_model
         self.backend_name = backend
         self.n_linearizations = n_linearizations
-        self.n_rows = 3 * n_obstacles + n_boundary
+        self.n_rows = (3 * n_obstacles if constraints == "paper" else self.path_rows.n_rows) + n_boundary
         self.soft_penalty = soft_penalty
         self.max_lateral_acceleration = max_lateral_acceleration
         self.soft_steering = soft_steering
@@ -342,22 +355,21 @@ class SafetyFilter:
         low, high = self.qp_box(scene)
         target = np.clip(np.array([u_rl[0], np.tan(u_rl[1])]), low, high)
         w_full, w_plain = self.margin(scene.dt, sigma_ju), self.margin(scene.dt, 0.0)
-        pairs = select_pairs(scene, self.n_obstacles, self.n_boundary, self.constant_velocity, self.road_model)
-        if len(pairs) == 0:
+        rows, road = self.rows(scene)
+        if len(road) == 0:
             outcome = StageOutcome(target, "none", w_full, 0.0, float("inf"), True, 0)
             return self._result(outcome, target, SolveLog(), w_full, 0, float("inf"))
-        rows = ttcbf_rows(scene.ego_state, pairs, scene.wheelbase, scene.dt, self.decay)
         min_h = float(np.min(rows.h))
         values = rows.values(target)
         if np.all(np.isfinite(values)) and np.min(values) >= w_full:
             # the exact condition g_i(u_RL) >= W(sigma_JU) holds for every row: no intervention
             outcome = StageOutcome(target, "none", w_full, 0.0, float(np.min(values)) - w_full, True, 0)
-            return self._result(outcome, target, SolveLog(), w_full, len(pairs), min_h)
+            return self._result(outcome, target, SolveLog(), w_full, len(road), min_h)
         low, high = self.steering_limits(low, high, target, scene.ego_state[2], scene.wheelbase)
         problem = LadderProblem(
             rows=rows,
             linear=LinearRows.around(rows, target),
-            road=~pairs.is_obstacle,
+            road=road,
             low=low,
             high=high,
             target=target,
@@ -365,7 +377,25 @@ class SafetyFilter:
             w_plain=w_plain,
         )
         log = SolveLog()
-        return self._result(self._ladder(problem, log), target, log, w_full, len(pairs), min_h)
+        return self._result(self._ladder(problem, log), target, log, w_full, len(road), min_h)
+
+    def rows(self, scene: Scene) -> tuple[TTCBFRows, np.ndarray]:
+        """
+        The exact TTCBF rows of ``scene`` for this filter's constraint set, and which of them are road rows.
+
+        ``"paper"``: E24-E27 for the pairs of :func:`~sb3_usdc.safety.constraints.select_pairs`. ``"path"``: the
+        path rows (:class:`~sb3_usdc.safety.path_rows.PathRows`, ``h`` in m) followed by the paper's road rows.
+
+        :return: the rows and the road mask, shape (k,)
+        """
+        n_obstacles = self.n_obstacles if self.constraints == "paper" else 0
+        pairs = select_pairs(scene, n_obstacles, self.n_boundary, self.constant_velocity, self.road_model)
+        rows = ttcbf_rows(scene.ego_state, pairs, scene.wheelbase, scene.dt, self.decay)
+        if self.constraints == "paper":
+            return rows, ~pairs.is_obstacle
+        path = self.path_rows(scene)
+        road = np.concatenate([np.zeros(len(path.h), dtype=bool), ~pairs.is_obstacle])
+        return TTCBFRows(np.concatenate([path.h, rows.h]), np.concatenate([path.coefficients, rows.coefficients])), road
 
     def _result(
         self, outcome: StageOutcome, target: np.ndarray, log: SolveLog, margin: float, n_rows: int, min_h: float
@@ -533,6 +563,7 @@ class SafetyFilter:
 
     def __repr__(self) -> str:
         return (
-            f"SafetyFilter(N={self.n_obstacles}, M={self.n_boundary}, decay={self.decay}, gamma={self.gamma}, "
+            f"SafetyFilter(constraints={self.constraints}, N={self.n_obstacles}, M={self.n_boundary}, decay={self.decay}, "
+            f"gamma={self.gamma}, "
             f"margin={self.margin_form}:{self.margin_gain}, backend={self.backend_name})"
         )

@@ -1,0 +1,185 @@
+"""Path rows (ours, not in the paper): braking-feasibility barriers along the ego's route, in the TTCBF form of E25.
+
+The paper's obstacle rows (E24) keep every obstacle circle outside a disc around every ego circle and let ``h``
+decay by ``lambda h`` per step whatever the distance: a car that approaches faster than ``lambda d / (2 dt)``
+violates its rows whatever the ego does, and the filter freezes (``docs/safety_filter.md``, "Why direct mode
+freezes"). The path rows instead ask only what the ego controls: that it can still stop, braking at ``a_b``, before
+whatever will occupy its own path when it gets there (an ACC / backup-set barrier, e.g. Ames et al. 2014).
+
+For every obstacle circle ``j`` (centre ``c_j``, velocity ``w_j``, radius ``r_j``), its constant-velocity positions
+``c_j + w_j tau`` at ``tau = 0, time_step, ..., horizon`` are projected on the ego's path (``Scene.path_points``;
+the straight line along the heading without one). The circle *occupies* the path where its centre is within
+``R_j = r_ego + r_j`` of the path, ahead of the ego's front circle. Circles that never occupy the path get no row
+(traffic that does not cross the ego's path never constrains it, however fast it is). Otherwise, with arc lengths
+``s`` along the path and ``s_f`` the ego's front circle:
+
+* **on the path now** (a leader, a stopped or crossing car ahead): stop behind it, at its current arc ``s_j``, and
+  count its speed along the path ``w_j = max(0, w_j . t)`` as braking at ``a_b`` as well:
+  ``h = s_j - s_f - R_j - buffer - (v^2 - w_j^2) / (2 a_b)``.
+* **on the path later** (crossing traffic): a conflict between ``tau_in`` and ``tau_out`` over ``[s_in, s_out]``.
+  No row where the ego clears ``s_out + R_j`` ``pass_gap`` before ``tau_in`` (accelerating at
+  ``crossing_acceleration`` up to ``crossing_speed``, or at its current speed if faster), or where even its
+  earliest arrival at ``s_in - R_j`` (full throttle up to 15 m/s) comes ``clear_gap`` after ``tau_out``: the
+  timing does not depend on whether the ego is braking now, so the rows do not come and go as it slows down.
+  Otherwise stop before the box (``Scene.path_box_entry``: ``s_box - s_f - r_ego - buffer``) where the conflict lies
+  in the box and the ego can still stop before it at the box's full braking ``-a_min``, else before the conflict
+  (``s_in`` instead of ``s_j``, ``w_j = 0``). Where it cannot stop before either even at ``-a_min`` without the
+  buffer, it is committed and the row is dropped: keep moving.
+* Both apply the same to every obstacle circle (the rows of the ``n_rows`` smallest ``h`` are kept).
+
+Along the path ``s_dot = v`` and ``s_j`` moves at ``w_j``, so ``h_dot = w_j - v - v a / a_b`` and ``h_ddot = -a -
+a^2 / a_b``; the TTCBF condition (E25, r = 2) ``g = dt h_dot + dt^2 / 2 h_ddot + decay h >= W`` uses the bound
+``a^2 <= max(a_min^2, a_max^2)`` (conservative by at most ``dt^2 max a^2 / (2 a_b)``, 2.5 cm at 10 Hz), so ``g`` is
+affine in ``a_lon`` and does not depend on the steering: the rows never make the filter swerve. ``h`` is in metres
+(the paper's rows in m^2); the margin ``W(sigma_JU)`` of E29-E30 and the vote of E31 apply unchanged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sb3_usdc.safety.constraints import TTCBFRows
+from sb3_usdc.safety.scene import Scene
+
+STRAIGHT_PATH_LENGTH = 200.0
+"""Length of the straight path along the heading used when the scene has no path (m)."""
+TOP_SPEED = 15.0
+"""Top speed of the ego in the earliest-arrival time (m/s; the environment clips its speed there)."""
+
+
+def travel_time(distance: np.ndarray, speed: float, acceleration: float, top_speed: float) -> np.ndarray:
+    """
+    Time to cover ``distance`` from ``speed`` accelerating at ``acceleration`` up to ``max(top_speed, speed)``.
+
+    :param distance: distances (m); negative ones take no time
+    :param speed: current speed (m/s)
+    :param acceleration: acceleration until the top speed (m/s^2, > 0)
+    :param top_speed: top speed (m/s)
+    :return: the times (s), shape of ``distance``
+    """
+    distance = np.maximum(distance, 0.0)
+    speed = max(speed, 0.0)
+    top = max(top_speed, speed, 1e-6)
+    ramp = (top**2 - speed**2) / (2.0 * acceleration)
+    accelerating = (np.sqrt(speed**2 + 2.0 * acceleration * np.minimum(distance, ramp)) - speed) / acceleration
+    return accelerating + np.maximum(distance - ramp, 0.0) / top
+
+
+def project_on_polyline(points: np.ndarray, polyline: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """
+    Closest points of a polyline (its first and last segments extended beyond its ends).
+
+    :param points: positions, shape (..., 2)
+    :param polyline: vertices, shape (P, 2), P >= 2
+    :return: arc lengths from the first vertex, unsigned distances and unit tangents there, shapes (...), (...),
+        (..., 2)
+    """
+    vectors = np.diff(polyline, axis=0)
+    lengths = np.maximum(np.linalg.norm(vectors, axis=1), 1e-12)
+    tangents = vectors / lengths[:, None]
+    low, high = np.zeros(len(lengths)), lengths.copy()
+    low[0], high[-1] = -np.inf, np.inf
+    flat = points.reshape(-1, 2)
+    delta = flat[:, None, :] - polyline[None, :-1]
+    t = np.clip(np.einsum("ksi,si->ks", delta, tangents), low, high)
+    distances = np.linalg.norm(delta - t[..., None] * tangents, axis=-1)
+    nearest = np.argmin(distances, axis=1)
+    rows = np.arange(len(flat))
+    arcs = np.concatenate(([0.0], np.cumsum(lengths)[:-1]))[nearest] + t[rows, nearest]
+    shape = points.shape[:-1]
+    return arcs.reshape(shape), distances[rows, nearest].reshape(shape), tangents[nearest].reshape(*shape, 2)
+
+
+@dataclass(frozen=True)
+class PathRows:
+    """
+    Builder of the path rows (module docstring) of a scene.
+
+    :param braking: deceleration ``a_b`` the barrier plans with (m/s^2, below the box's ``-a_min`` to keep a reserve)
+    :param decay: ``lambda`` of ``alpha(h) = lambda h`` for these rows (per step, ``0 < lambda <= 1``)
+    :param horizon: prediction horizon of the obstacles (s)
+    :param time_step: sampling of the prediction (s)
+    :param buffer: distance kept to the obstacle's circle or the box entry when stopped (m)
+    :param pass_gap: the ego passes first only this long before the obstacle arrives (s)
+    :param clear_gap: the ego arrives only this long after the obstacle has left (s)
+    :param crossing_acceleration: acceleration of the ego's own crossing in the pass-first test (m/s^2)
+    :param crossing_speed: top speed of that crossing (m/s)
+    :param n_rows: most rows kept, those with the smallest ``h``
+    """
+
+    braking: float = 4.0
+    decay: float = 0.5
+    horizon: float = 6.0
+    time_step: float = 0.25
+    buffer: float = 1.0
+    pass_gap: float = 1.0
+    clear_gap: float = 0.5
+    crossing_acceleration: float = 2.0
+    crossing_speed: float = 10.0
+    n_rows: int = 6
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.decay <= 1.0:
+            raise ValueError(f"PathRows.decay must be in (0, 1], got {self.decay}")
+        for name in ("braking", "horizon", "time_step", "crossing_acceleration", "crossing_speed"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"PathRows.{name} must be > 0, got {getattr(self, name)}")
+        if self.buffer < 0.0 or self.pass_gap < 0.0 or self.clear_gap < 0.0 or self.n_rows < 1:
+            raise ValueError("PathRows.buffer, pass_gap and clear_gap must be >= 0 and n_rows >= 1")
+
+    def __call__(self, scene: Scene) -> TTCBFRows:
+        """The path rows of ``scene``: ``h`` (m) and the coefficients of ``g`` in ``[1, a, t, a t, t^2]``."""
+        x, y, v, phi = scene.ego_state
+        heading = np.array([np.cos(phi), np.sin(phi)])
+        path = scene.path_points
+        if len(path) == 0:
+            path = np.array([x, y]) + np.array([0.0, STRAIGHT_PATH_LENGTH])[:, None] * heading
+        if len(scene.obstacle_centers) == 0:
+            return TTCBFRows(np.zeros(0), np.zeros((0, 5)))
+        ego_arc = project_on_polyline(np.array([x, y]), path)[0]
+        front = ego_arc + scene.ego_circle_offsets.max()
+        back = ego_arc + scene.ego_circle_offsets.min()
+        taus = np.arange(0.0, self.horizon + 0.5 * self.time_step, self.time_step)
+        predicted = scene.obstacle_centers[None] + taus[:, None, None] * scene.obstacle_velocities[None]
+        arcs, laterals, tangents = project_on_polyline(predicted, path)  # (T, J)
+        reach = scene.ego_radius + scene.obstacle_radii  # R_j
+        occupied = (laterals < reach) & (arcs > front)
+        used = occupied.any(axis=0)
+        if not used.any():
+            return TTCBFRows(np.zeros(0), np.zeros((0, 5)))
+        occupied, arcs, reach = occupied[:, used], arcs[:, used], reach[used]
+        now = occupied[0]
+        s_in = np.where(occupied, arcs, np.inf).min(axis=0)
+        s_out = np.where(occupied, arcs, -np.inf).max(axis=0)
+        tau_in = taus[np.argmax(occupied, axis=0)]
+        tau_out = np.where(occupied[-1], np.inf, taus[len(taus) - 1 - np.argmax(occupied[::-1], axis=0)])
+        arrival = travel_time(s_in - reach - front, v, scene.action_high[0], TOP_SPEED)
+        cleared = travel_time(s_out + reach - back, v, self.crossing_acceleration, self.crossing_speed)
+        relevant = (cleared + self.pass_gap > tau_in) & (arrival < tau_out + self.clear_gap)
+        # on the path now: stop behind the circle where it is, crediting its own braking from w_j along the path
+        along = np.maximum(np.einsum("ji,ji->j", scene.obstacle_velocities[used], tangents[0, used]), 0.0)
+        stopping, full_stop = v * v / (2.0 * self.braking), v * v / (2.0 * -scene.action_low[0])
+        h_now = arcs[0] - front - reach - self.buffer - stopping + along**2 / (2.0 * self.braking)
+        # on the path later: stop before the box (a conflict in it, while that is still possible), else before it;
+        # committed (cannot stop before the conflict even at full braking): keep moving
+        to_conflict = s_in - front - reach
+        h_conflict = to_conflict - self.buffer - stopping
+        if scene.path_box_entry is not None:
+            to_box = scene.path_box_entry - front - scene.ego_radius
+            before_box = (s_in > scene.path_box_entry) & (to_box >= full_stop)
+            h_conflict = np.where(before_box, to_box - self.buffer - stopping, h_conflict)
+        h = np.where(now, h_now, h_conflict)
+        speeds = np.where(now, along, 0.0)
+        keep = relevant & (now | (to_conflict >= full_stop))
+        h, speeds = h[keep], speeds[keep]
+        order = np.argsort(h, kind="stable")[: self.n_rows]
+        h, speeds = h[order], speeds[order]
+        dt, braking = scene.dt, self.braking
+        a_bound = max(scene.action_low[0] ** 2, scene.action_high[0] ** 2)
+        # g = dt h_dot + dt^2/2 h_ddot + lambda h with h_dot = w - v - v a / a_b, h_ddot = -a - a^2 / a_b (E25, r = 2)
+        coefficients = np.zeros((len(h), 5))
+        coefficients[:, 0] = dt * (speeds - v) + self.decay * h - 0.5 * dt**2 * a_bound / braking
+        coefficients[:, 1] = -dt * v / braking - 0.5 * dt**2
+        return TTCBFRows(h, coefficients)

@@ -1,0 +1,129 @@
+"""Path rows (``constraints="path"``, ours): braking-feasibility barriers along the ego's path."""
+
+import numpy as np
+import pytest
+
+from sb3_usdc.safety.filter import SafetyFilter, uncertainty_margin
+from sb3_usdc.safety.path_rows import PathRows, project_on_polyline
+from sb3_usdc.safety.scene import Scene
+from sb3_usdc.safety.synthetic import SyntheticSceneEnv
+from tests.test_safety_closed_loop import rollout
+
+# the ego drives along +x; arc lengths start at x = -50 m: the box entry (stop line, arc 70 m) is 20 m ahead of the rear axle
+PATH = np.array([[-50.0, 0.0], [150.0, 0.0]])
+
+
+def scene(vehicles=(), speed: float = 8.0, **kwargs) -> Scene:
+    """A synthetic scene with the straight path above (ego rear axle at the origin)."""
+    env = SyntheticSceneEnv(ego_state=(0.0, 0.0, speed, 0.0), vehicles=np.reshape(vehicles, (-1, 4)))
+    base = env.scene()
+    fields = {name: getattr(base, name) for name in base.__dataclass_fields__}
+    return Scene(**{**fields, "path_points": PATH, "path_box_entry": 70.0, **kwargs})
+
+
+def test_projection_on_a_polyline():
+    arcs, laterals, tangents = project_on_polyline(
+        np.array([[1.0, 2.0], [12.0, 3.0], [-2.0, -1.0]]), np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]])
+    )
+    np.testing.assert_allclose(arcs, [1.0, 13.0, -2.0])
+    np.testing.assert_allclose(laterals, [2.0, 2.0, 1.0])
+    np.testing.assert_allclose(tangents, [[1.0, 0.0], [0.0, 1.0], [1.0, 0.0]])
+
+
+def test_scene_validates_the_path():
+    with pytest.raises(ValueError, match="path_points"):
+        scene(path_points=np.zeros((1, 2)))
+    with pytest.raises(ValueError, match="path_box_entry"):
+        scene(path_box_entry=float("nan"))
+
+
+def test_traffic_off_the_path_gives_no_row():
+    # a fast car on the neighbouring lane (4 m beside the path) and one driving away behind: no row, no intervention,
+    # where the paper's rows ask the ego to brake for the oncoming car
+    oncoming = ((25.0, 4.0, np.pi, 12.0), (-15.0, 0.0, np.pi, 5.0))
+    assert len(PathRows()(scene(oncoming)).h) == 0
+    u_rl = np.array([2.0, 0.0])
+    assert SafetyFilter(constraints="path").solve(scene(oncoming), u_rl).stage == "none"
+    assert SafetyFilter(constraints="paper").solve(scene(oncoming), u_rl).stage != "none"
+
+
+def test_leader_row_is_the_braking_distance_and_does_not_steer():
+    # a car 30 m ahead at 5 m/s: h = s_j - s_f - R - buffer - (v^2 - w^2) / (2 a_b)
+    rows = PathRows(n_rows=1)(scene(((30.0, 0.0, 0.0, 5.0),), speed=10.0))
+    settings, base = PathRows(), scene()
+    # the leader's rear circle is 1.55 m behind its centre; R = 2 * 1.1 (synthetic circles)
+    expected = (
+        (30.0 - 1.55) - base.ego_circle_offsets.max() - 2.2 - settings.buffer - (100.0 - 25.0) / (2.0 * settings.braking)
+    )
+    np.testing.assert_allclose(rows.h, [expected])
+    np.testing.assert_array_equal(rows.coefficients[:, 2:], 0.0)  # no steering term: the rows never swerve
+    assert rows.coefficients[0, 1] < 0.0  # braking helps (the soft stage keeps the row)
+
+
+def crossing(arrival: float, speed: float = 8.0) -> tuple[float, float, float, float]:
+    """A car crossing the path at x = 30 m from y < 0, its front circle at the path after ``arrival`` seconds."""
+    return (30.0, -(speed * arrival + 1.55 + 2.2), np.pi / 2, speed)
+
+
+def test_crossing_traffic_row_depends_on_who_arrives_first():
+    # ego at 8 m/s reaches x = 30 m in ~3 s: a car arriving then conflicts, one arriving after the ego has cleared
+    # (with the pass gap) or one that has left before the ego gets there does not
+    assert len(PathRows()(scene((crossing(3.0),))).h) > 0
+    assert len(PathRows()(scene((crossing(5.9),))).h) == 0
+    assert len(PathRows()(scene((crossing(-2.0),))).h) == 0
+
+
+def test_conflict_in_the_box_stops_the_ego_before_the_box_and_a_committed_ego_keeps_going():
+    settings = PathRows()
+    base = scene()
+    front = base.ego_circle_offsets.max()
+    # box entry 20 m ahead, conflict 30 m ahead: the row stops the ego's front circle r_ego + buffer before the box
+    rows = settings(scene((crossing(3.0),)))
+    expected = 20.0 - front - base.ego_radius - settings.buffer - 64.0 / (2.0 * settings.braking)
+    np.testing.assert_allclose(rows.h, expected)
+    # too close to stop before the box (box entry 8 m ahead at 8 m/s): stop before the conflict point instead
+    rows = settings(scene((crossing(3.0),), path_box_entry=58.0))
+    np.testing.assert_allclose(rows.h, 30.0 - front - 2 * base.ego_radius - settings.buffer - 8.0)
+    # too close to stop before the conflict point (6 m ahead at 14 m/s): committed, no row
+    assert len(settings(scene(((11.0, -9.0, np.pi / 2, 8.0),), speed=14.0, path_box_entry=None)).h) == 0
+
+
+STOPPED_AHEAD = dict(vehicles=((25.0, 0.0, 0.0, 0.0),), dt=0.1, max_steps=80)
+
+
+@pytest.mark.parametrize(
+    "kwargs, u_rl",
+    [
+        (STOPPED_AHEAD, (0.5, 0.0)),
+        (dict(vehicles=((15.0, 0.0, 0.0, 0.0),), dt=0.1, max_steps=60), (1.0, 0.0)),
+        (dict(vehicles=((30.0, -25.2, np.pi / 2, 7.0), (30.0, -40.0, np.pi / 2, 7.0)), dt=0.1), (0.25, 0.0)),
+        (dict(vehicles=((25.0, 0.0, 0.0, 0.0),), dt=0.2, max_steps=40), (0.5, 0.0)),
+    ],
+    ids=["stopped car", "stopped car, close", "crossing traffic", "stopped car, 5 Hz"],
+)
+def test_path_rows_keep_the_synthetic_closed_loop_safe(kwargs, u_rl):
+    env = SyntheticSceneEnv(ego_state=(0.0, 0.0, 8.0, 0.0), **kwargs)
+    assert rollout(env, np.array(u_rl), None)[0] < 0.0
+    min_h, stages = rollout(env, np.array(u_rl), SafetyFilter(constraints="path"))
+    assert min_h >= 0.0
+    assert stages.get("hard", 0) > 0
+
+
+def test_uncertainty_margin_brakes_harder_on_path_rows():
+    # the margin W(sigma_JU) of E29-E30 enters the path rows unchanged: more uncertainty, earlier braking
+    situation = scene(((22.0, 0.0, 0.0, 0.0),), speed=10.0)
+    safety_filter = SafetyFilter(constraints="path", margin_gain=5.0)
+    plain = safety_filter.solve(situation, np.array([3.0, 0.0]), sigma_ju=0.0)
+    uncertain = safety_filter.solve(situation, np.array([3.0, 0.0]), sigma_ju=1.0)
+    assert plain.stage == uncertain.stage == "hard"
+    assert uncertain.action[0] < plain.action[0] < 3.0
+    assert uncertain.margin == pytest.approx(uncertainty_margin(50.0, 0.1, 1.0, gain=5.0))
+
+
+def test_unknown_constraint_set_and_bad_settings_raise():
+    with pytest.raises(ValueError, match="constraint set"):
+        SafetyFilter(constraints="highway")
+    with pytest.raises(ValueError, match="decay"):
+        PathRows(decay=0.0)
+    with pytest.raises(ValueError, match="braking"):
+        PathRows(braking=-1.0)
