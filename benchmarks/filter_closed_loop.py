@@ -3,8 +3,10 @@ Closed loop of the HOCBF safety filter on the intersection environment with scri
 
 For every policy, the same seeded episodes (default traffic) run without the filter (``off``), with the Dir-CBF
 baseline (``direct``) and in mode ``usdc`` with an untrained tiny USDC model attached (its critics vote, so
-``usdc`` executes ``u_RL`` at some interventions). Prints a Markdown table of collisions, off-road exits,
-arrivals and the ladder stages used.
+``usdc`` executes ``u_RL`` at some interventions), once per constraint set (``--constraints``: the paper's rows,
+our path rows). Prints a Markdown table of collisions, off-road exits, arrivals, lane exits caused by the filter
+(the ego's centre more than 2 m from its route's centre line within 1 s of a step where the filter changed the
+steering), the smallest ``h`` of a hard/relaxed step and the ladder stages used.
 
 Policies (``u = [a_lon, delta_f]`` normalised; positive steering turns to the driver's right):
 
@@ -12,6 +14,8 @@ Policies (``u = [a_lon, delta_f]`` normalised; positive steering turns to the dr
 * ``const-left`` / ``const-right``: ``[0.3, -0.3]`` / ``[0.3, 0.3]`` on the left / right task (circles off the road)
 * ``pursuit-<task>``: throttle 0.3 and pure-pursuit steering on the observed waypoint 6 m ahead, per task
 * ``random``: uniform random actions (seeded), random task
+* ``follower-<task>``: ``LaneFollower(env, speed=10)``, pure pursuit along the route at 10 m/s, never yields
+* ``expert-<task>``: ``RuleBasedExpert(env)`` (IDM and gap acceptance)
 * ``model-<task>``: a trained USDC model (``--model``, deterministic actions), per task
 
 Usage::
@@ -19,6 +23,8 @@ Usage::
     python benchmarks/filter_closed_loop.py --episodes 10
     python benchmarks/filter_closed_loop.py --episodes 10 --policies const-straight random --modes off direct
     python benchmarks/filter_closed_loop.py --episodes 12 --policies model-left --model M.zip --policy-frequency 10
+    python benchmarks/filter_closed_loop.py --episodes 20 --policies follower-left expert-left random \
+        --policy-frequency 10 --constraints paper path
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ import numpy as np
 import torch
 
 from sb3_usdc.envs import ENV_ID, register_envs
+from sb3_usdc.experts import LaneFollower, RuleBasedExpert
 from sb3_usdc.safety import HOCBFSafetyFilter, attach_model
 
 Policy = Callable[[np.ndarray, np.random.Generator], np.ndarray]
@@ -65,6 +72,14 @@ def pursuit(env: gym.Env, throttle: float = 0.3, waypoint: int = 1) -> Policy:
     return act
 
 
+TASKS = ("left", "straight", "right")
+
+
+def driver(scripted: LaneFollower | RuleBasedExpert) -> Policy:
+    """A scripted driver (SB3's ``predict``) as a policy."""
+    return lambda obs, rng: scripted.predict(obs)[0]
+
+
 POLICIES: dict[str, tuple[str, Callable[[gym.Env], Policy]]] = {
     "const-straight": ("straight", lambda env: constant((0.6, 0.0))),
     "const-left": ("left", lambda env: constant((0.3, -0.3))),
@@ -73,7 +88,13 @@ POLICIES: dict[str, tuple[str, Callable[[gym.Env], Policy]]] = {
     "pursuit-left": ("left", pursuit),
     "pursuit-right": ("right", pursuit),
     "random": ("random", lambda env: lambda obs, rng: rng.uniform(-1.0, 1.0, 2).astype(np.float32)),
+    **{f"follower-{task}": (task, lambda env: driver(LaneFollower(env, speed=10.0))) for task in TASKS},
+    **{f"expert-{task}": (task, lambda env: driver(RuleBasedExpert(env))) for task in TASKS},
 }
+LANE_HALF_WIDTH = 2.0
+"""The ego has left its route's lanes when its centre is farther than this from the route's centre line (m)."""
+STEERING_MEMORY = 10
+"""A lane exit counts as caused by the filter when the filter changed the steering in the last this many steps."""
 MODEL_POLICIES = ("model-left", "model-straight", "model-right")
 MODES = ("off", "direct", "usdc")
 
@@ -92,20 +113,37 @@ def run(policy_name: str, mode: str, episodes: int, filter_kwargs: dict, env_con
     if mode == "usdc":
         attach_model(env, tiny_model(env))
     outcomes, stages, steps, start = Counter(), Counter(), 0, time.perf_counter()
+    min_h, lane_exits, base = float("inf"), 0, env.unwrapped
     for seed in range(episodes):
         obs, _ = env.reset(seed=seed)
         policy, rng = make_policy(env), np.random.default_rng(seed)
+        path, since_steering, left_lane = base.junction.paths[base.vehicle.route_key], STEERING_MEMORY + 1, False
         while True:
             obs, _, terminated, truncated, info = env.step(policy(obs, rng))
-            stages[info["safety"]["stage"]] += 1
+            report = info["safety"]
+            stages[report["stage"]] += 1
+            if report["stage"] in ("hard", "relaxed"):
+                min_h = min(min_h, report["min_h"])
+            steered = abs(report["executed_action"][1] - report["rl_action"][1]) > 1e-3
+            since_steering = 0 if steered else since_steering + 1
+            lateral = path.project(base.vehicle.position[None])[1][0]
+            left_lane |= bool(lateral > LANE_HALF_WIDTH and since_steering <= STEERING_MEMORY)
             steps += 1
             if terminated or truncated:
                 break
+        lane_exits += left_lane
         outcome = (
             "offroad" if info["offroad"] else "collision" if info["crashed"] else "arrived" if info["arrived"] else "frozen"
         )
         outcomes[outcome] += 1
-    return {"outcomes": outcomes, "stages": stages, "steps": steps, "seconds": time.perf_counter() - start}
+    return {
+        "outcomes": outcomes,
+        "stages": stages,
+        "steps": steps,
+        "seconds": time.perf_counter() - start,
+        "min_h": min_h,
+        "lane_exits": lane_exits,
+    }
 
 
 def main() -> None:
@@ -118,6 +156,7 @@ def main() -> None:
     parser.add_argument("--static", action="store_true", help="static obstacles in the derivatives (constant_velocity=False)")
     parser.add_argument("--soft-steering", choices=("road", "rl"), default=None, help="steering of the soft stage")
     parser.add_argument("--model", default=None, help="USDC zip: adds the policies model-left/-straight/-right")
+    parser.add_argument("--constraints", nargs="+", default=["paper"], choices=["paper", "path"], help="constraint sets")
     parser.add_argument("--policy-frequency", type=int, default=None, help="policy Hz (default: the env's, 5)")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -141,20 +180,26 @@ def main() -> None:
         args.policies += [name for name in MODEL_POLICIES if name not in args.policies]
     settings = filter_kwargs or "defaults"
     print(f"{args.episodes} episodes per row (seeds 0-{args.episodes - 1}), default traffic, filter {settings}\n")
-    print("| policy | mode | collision | off-road | arrived | frozen | stages (none/hard/relaxed/soft/emergency) | s |")
-    print("|---|---|---|---|---|---|---|---|")
+    print(
+        "| policy | mode | rows | collision | off-road | arrived | frozen | lane exits (filter) | min h hard/relaxed "
+        "| stages (none/hard/relaxed/soft/emergency) | s |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for policy_name in args.policies:
         for mode in args.modes:
-            r = run(policy_name, mode, args.episodes, filter_kwargs, env_config)
-            o, s = r["outcomes"], r["stages"]
-            stage_text = (
-                "-" if mode == "off" else "/".join(str(s[k]) for k in ("none", "hard", "relaxed", "soft", "emergency"))
-            )
-            print(
-                f"| {policy_name} | {mode} | {o['collision']} | {o['offroad']} | {o['arrived']} | {o['frozen']} "
-                f"| {stage_text} | {r['seconds']:.0f} |",
-                flush=True,
-            )
+            for constraints in ["-"] if mode == "off" else args.constraints:
+                kwargs = filter_kwargs if mode == "off" else {**filter_kwargs, "constraints": constraints}
+                r = run(policy_name, mode, args.episodes, kwargs, env_config)
+                o, s = r["outcomes"], r["stages"]
+                stage_text = (
+                    "-" if mode == "off" else "/".join(str(s[k]) for k in ("none", "hard", "relaxed", "soft", "emergency"))
+                )
+                min_h = "-" if mode == "off" or r["min_h"] == float("inf") else f"{r['min_h']:.2f}"
+                print(
+                    f"| {policy_name} | {mode} | {constraints} | {o['collision']} | {o['offroad']} | {o['arrived']} "
+                    f"| {o['frozen']} | {r['lane_exits']} | {min_h} | {stage_text} | {r['seconds']:.0f} |",
+                    flush=True,
+                )
 
 
 if __name__ == "__main__":
