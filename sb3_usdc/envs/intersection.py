@@ -69,6 +69,7 @@ CIRCLE_RADIUS = float(np.hypot(Vehicle.LENGTH / 6, Vehicle.WIDTH / 2))
 
 EGO_ARM = 0
 POLYLINE_STEP = 0.5  # sampling of the reference lines (m)
+PREDICTION_TIMES = tuple(0.25 * k for k in range(25))  # obstacle predictions of scene(): 0 to 6 s (s)
 
 
 class ReferenceLine:
@@ -745,7 +746,8 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
         ``perception_distance``, with the velocity over ground of each circle centre. Boundary points: for every kerb
         element (8 straight kerbs, 4 corner arcs) its closest point to each ego circle centre, kept when within
         ``boundary_radius``. Path: the centre line of the ego's route (``junction.RoutePath``) and the arc length of its
-        box entry (stop line), for the filter's path rows.
+        box entry (stop line), for the filter's path rows. Predictions at :data:`PREDICTION_TIMES`: a vehicle inside the
+        box (its lane tells its route) at its speed along that route, every other at constant velocity.
         """
         ego = self.vehicle
         path = self.junction.paths[ego.route_key]
@@ -755,18 +757,30 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
             for i, v in enumerate(m["others"])
             if np.linalg.norm(v.position - ego.position) < self.config["perception_distance"]
         ]
+        centres, velocities = m["other_circles"][near], m["other_velocities"][near]
+        times = np.asarray(PREDICTION_TIMES)
+        predictions = centres[None] + times[:, None, None, None] * velocities[None]  # (T, n, 3, 2)
+        for k, i in enumerate(near):
+            vehicle = m["others"][i]
+            routes = self.junction.possible_routes(vehicle.lane_index)
+            if len(routes) == 1 and vehicle.lane_index == routes[0][1]:  # in the box: along its route
+                route = self.junction.paths[routes[0]]
+                arc = route.project(vehicle.position[None])[0][0] + vehicle.speed * times
+                predictions[:, k] = route.point_at((arc[:, None] + CIRCLE_OFFSETS[None]).ravel()).reshape(-1, 3, 2)
         return Scene(
             ego_state=np.array([*ego.rear_axle, ego.speed, ego.heading]),
             wheelbase=ego.WHEELBASE,
             ego_circle_offsets=ego.REAR_AXLE_OFFSET + CIRCLE_OFFSETS,
             ego_radius=CIRCLE_RADIUS,
-            obstacle_centers=m["other_circles"][near].reshape(-1, 2),
+            obstacle_centers=centres.reshape(-1, 2),
             obstacle_radii=np.full(3 * len(near), CIRCLE_RADIUS),
-            obstacle_velocities=m["other_velocities"][near].reshape(-1, 2),
+            obstacle_velocities=velocities.reshape(-1, 2),
             boundary_points=np.unique(m["boundary"], axis=0),
             action_low=self.action_low,
             action_high=self.action_high,
             dt=self.dt,
             path_points=path.points,
             path_box_entry=path.box_entry,
+            prediction_times=times,
+            obstacle_predictions=predictions.reshape(len(times), -1, 2),
         )

@@ -21,6 +21,8 @@ Conventions (SI units, world frame, angles in radians):
 * ``path_points`` (optional) is the centre line of the ego's route as a polyline, and ``path_box_entry`` the arc
   length along it (from its first point) of the junction box entry (the stop line); the path rows of the filter
   (``constraints="path"``) measure distances along it. Without a path they use the straight line along the heading.
+* ``obstacle_predictions`` (optional) are predicted obstacle circle centres at ``prediction_times`` (s from now,
+  the first 0), e.g. along the lane a vehicle is on; the path rows predict at constant velocity without them.
 """
 
 from __future__ import annotations
@@ -49,6 +51,8 @@ class Scene:
     :param dt: duration of one control step (s)
     :param path_points: the ego route's centre line, shape (P, 2) with P = 0 (none) or P >= 2
     :param path_box_entry: arc length of the box entry along ``path_points`` (m), None: no box
+    :param prediction_times: times of ``obstacle_predictions`` (s, increasing from 0), shape (T,) (T = 0: none)
+    :param obstacle_predictions: predicted centres of every obstacle circle, shape (T, K, 2)
     :raises ValueError: for arrays of the wrong shape or with non-finite entries, obstacle arrays of different
         lengths, a non-positive (or non-finite) wheelbase, radius or ``dt``, ``action_low >= action_high`` or steering
         bounds outside ``(-pi/2, pi/2)``
@@ -67,6 +71,8 @@ class Scene:
     dt: float = 0.2
     path_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     path_box_entry: float | None = None
+    prediction_times: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    obstacle_predictions: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 2)))
 
     def __post_init__(self) -> None:
         def as_array(name: str, shape: tuple[int | None, ...]) -> None:
@@ -88,6 +94,16 @@ class Scene:
         as_array("path_points", (None, 2))
         if len(self.path_points) == 1:
             raise ValueError("Scene.path_points must hold no point or at least 2")
+        as_array("prediction_times", (None,))
+        as_array("obstacle_predictions", (len(self.prediction_times), None, 2))
+        if len(self.prediction_times) and (
+            len(self.obstacle_predictions[0]) != len(self.obstacle_centers)
+            or self.prediction_times[0] != 0.0
+            or np.any(np.diff(self.prediction_times) <= 0.0)
+        ):
+            raise ValueError(
+                "Scene.obstacle_predictions must predict every obstacle circle at prediction_times increasing from 0"
+            )
         if self.path_box_entry is not None and not math.isfinite(self.path_box_entry):
             raise ValueError(f"Scene.path_box_entry must be finite or None, got {self.path_box_entry}")
         n_obstacles = len(self.obstacle_centers)
