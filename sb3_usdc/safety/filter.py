@@ -217,7 +217,7 @@ class SafetyFilter:
     :param constraints: the obstacle rows: ``"paper"`` (E24-E27: the ``N`` nearest obstacle circles against the
         three ego circles, decay ``decay``) or ``"path"`` (ours, not in the paper: braking-feasibility barriers along
         the ego's path for the obstacles that will occupy it, :class:`~sb3_usdc.safety.path_rows.PathRows`). The
-        road rows are the paper's in both.
+        road rows are the paper's in both (with ``PathRows.road_decay`` in ``"path"``).
     :param n_obstacles: ``N``, obstacle circles constrained (each against the 3 ego circles; ``"paper"`` only)
     :param n_boundary: ``M``, (ego circle, boundary point) pairs constrained
     :param decay: ``lambda`` of the class-K function ``alpha(h) = lambda * h`` (E11: ``0 < lambda <= 1``)
@@ -384,13 +384,15 @@ class SafetyFilter:
         The exact TTCBF rows of ``scene`` for this filter's constraint set, and which of them are road rows.
 
         ``"paper"``: E24-E27 for the pairs of :func:`~sb3_usdc.safety.constraints.select_pairs`. ``"path"``: the
-        path rows (:class:`~sb3_usdc.safety.path_rows.PathRows`, ``h`` in m) followed by the paper's road rows.
+        path rows (:class:`~sb3_usdc.safety.path_rows.PathRows`, ``h`` in m) followed by the paper's road rows with
+        the decay ``PathRows.road_decay``.
 
         :return: the rows and the road mask, shape (k,)
         """
         n_obstacles = self.n_obstacles if self.constraints == "paper" else 0
         pairs = select_pairs(scene, n_obstacles, self.n_boundary, self.constant_velocity, self.road_model)
-        rows = ttcbf_rows(scene.ego_state, pairs, scene.wheelbase, scene.dt, self.decay)
+        decay = self.decay if self.constraints == "paper" else self.path_rows.road_decay
+        rows = ttcbf_rows(scene.ego_state, pairs, scene.wheelbase, scene.dt, decay)
         if self.constraints == "paper":
             return rows, ~pairs.is_obstacle
         path = self.path_rows(scene)

@@ -6,8 +6,9 @@ violates its rows whatever the ego does, and the filter freezes (``docs/safety_f
 freezes"). The path rows instead ask only what the ego controls: that it can still stop, braking at ``a_b``, before
 whatever will occupy its own path when it gets there (an ACC / backup-set barrier, e.g. Ames et al. 2014).
 
-For every obstacle circle ``j`` (centre ``c_j``, velocity ``w_j``, radius ``r_j``), its constant-velocity positions
-``c_j + w_j tau`` at ``tau = 0, time_step, ..., horizon`` are projected on the ego's path (``Scene.path_points``;
+For every obstacle circle ``j`` (centre ``c_j``, velocity ``w_j``, radius ``r_j``), its predicted positions (the
+scene's ``obstacle_predictions``, else at constant velocity ``c_j + w_j tau`` at ``tau = 0, time_step, ..., horizon``)
+are projected on the ego's path (``Scene.path_points``;
 the straight line along the heading without one). The circle *occupies* the path where its centre is within
 ``R_j = r_ego + r_j`` of the path, ahead of the ego's front circle. Circles that never occupy the path get no row
 (traffic that does not cross the ego's path never constrains it, however fast it is). Otherwise, with arc lengths
@@ -25,7 +26,11 @@ the straight line along the heading without one). The circle *occupies* the path
   in the box and the ego can still stop before it at the box's full braking ``-a_min``, else before the conflict
   (``s_in`` instead of ``s_j``, ``w_j = 0``). Where it cannot stop before either even at ``-a_min`` without the
   buffer, it is committed and the row is dropped: keep moving.
-* Both apply the same to every obstacle circle (the rows of the ``n_rows`` smallest ``h`` are kept).
+* **merging ahead later** (it enters the path moving along it, ``w_j . t > merge_cosine |w_j|``, e.g. a car going
+  straight into the exit lane the ego turns into): a virtual leader at ``s_in - w_j tau_in`` (where it would be now
+  had it been on the path), speed ``w_j . t``, the leader row above; none where that is behind the ego's rear axle
+  (the merger follows the ego). No stop before the box for it: the ego slots in behind it.
+* The rows of the ``n_rows`` smallest ``h`` are kept.
 
 Along the path ``s_dot = v`` and ``s_j`` moves at ``w_j``, so ``h_dot = w_j - v - v a / a_b`` and ``h_ddot = -a -
 a^2 / a_b``; the TTCBF condition (E25, r = 2) ``g = dt h_dot + dt^2 / 2 h_ddot + decay h >= W`` uses the bound
@@ -99,14 +104,19 @@ class PathRows:
 
     :param braking: deceleration ``a_b`` the barrier plans with (m/s^2, below the box's ``-a_min`` to keep a reserve)
     :param decay: ``lambda`` of ``alpha(h) = lambda h`` for these rows (per step, ``0 < lambda <= 1``)
-    :param horizon: prediction horizon of the obstacles (s)
-    :param time_step: sampling of the prediction (s)
+    :param horizon: prediction horizon of the obstacles at constant velocity (s; a scene's own predictions have theirs)
+    :param time_step: sampling of that prediction (s)
     :param buffer: distance kept to the obstacle's circle or the box entry when stopped (m)
     :param pass_gap: the ego passes first only this long before the obstacle arrives (s)
     :param clear_gap: the ego arrives only this long after the obstacle has left (s)
+    :param merge_cosine: an obstacle that enters the path later moving along it (``w_j . t > merge_cosine |w_j|``)
+        merges ahead of the ego rather than crossing its path
     :param crossing_acceleration: acceleration of the ego's own crossing in the pass-first test (m/s^2)
     :param crossing_speed: top speed of that crossing (m/s)
     :param n_rows: most rows kept, those with the smallest ``h``
+    :param road_decay: ``lambda`` of the paper's road rows in the ``"path"`` constraint set (``SafetyFilter.decay`` is
+        the paper rows'): with 0.1 the half-plane kerb row allows a lateral approach of only ``0.1 h / (2 dt s)``
+        (1.8 m/s 4 m from the kerb at 10 Hz) and blocked the steering back into the lane after the box
     """
 
     braking: float = 4.0
@@ -114,15 +124,17 @@ class PathRows:
     horizon: float = 6.0
     time_step: float = 0.25
     buffer: float = 1.0
-    pass_gap: float = 1.0
+    pass_gap: float = 0.5
     clear_gap: float = 0.5
-    crossing_acceleration: float = 2.0
+    merge_cosine: float = 0.5
+    crossing_acceleration: float = 2.5
     crossing_speed: float = 10.0
     n_rows: int = 6
+    road_decay: float = 0.5
 
     def __post_init__(self) -> None:
-        if not 0.0 < self.decay <= 1.0:
-            raise ValueError(f"PathRows.decay must be in (0, 1], got {self.decay}")
+        if not (0.0 < self.decay <= 1.0 and 0.0 < self.road_decay <= 1.0):
+            raise ValueError(f"PathRows.decay and road_decay must be in (0, 1], got {self.decay}, {self.road_decay}")
         for name in ("braking", "horizon", "time_step", "crossing_acceleration", "crossing_speed"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"PathRows.{name} must be > 0, got {getattr(self, name)}")
@@ -141,8 +153,11 @@ class PathRows:
         ego_arc = project_on_polyline(np.array([x, y]), path)[0]
         front = ego_arc + scene.ego_circle_offsets.max()
         back = ego_arc + scene.ego_circle_offsets.min()
-        taus = np.arange(0.0, self.horizon + 0.5 * self.time_step, self.time_step)
-        predicted = scene.obstacle_centers[None] + taus[:, None, None] * scene.obstacle_velocities[None]
+        if len(scene.prediction_times):
+            taus, predicted = scene.prediction_times, scene.obstacle_predictions
+        else:
+            taus = np.arange(0.0, self.horizon + 0.5 * self.time_step, self.time_step)
+            predicted = scene.obstacle_centers[None] + taus[:, None, None] * scene.obstacle_velocities[None]
         arcs, laterals, tangents = project_on_polyline(predicted, path)  # (T, J)
         reach = scene.ego_radius + scene.obstacle_radii  # R_j
         occupied = (laterals < reach) & (arcs > front)
@@ -153,16 +168,27 @@ class PathRows:
         now = occupied[0]
         s_in = np.where(occupied, arcs, np.inf).min(axis=0)
         s_out = np.where(occupied, arcs, -np.inf).max(axis=0)
-        tau_in = taus[np.argmax(occupied, axis=0)]
+        entry = np.argmax(occupied, axis=0)
+        tau_in = taus[entry]
         tau_out = np.where(occupied[-1], np.inf, taus[len(taus) - 1 - np.argmax(occupied[::-1], axis=0)])
         arrival = travel_time(s_in - reach - front, v, scene.action_high[0], TOP_SPEED)
         cleared = travel_time(s_out + reach - back, v, self.crossing_acceleration, self.crossing_speed)
         relevant = (cleared + self.pass_gap > tau_in) & (arrival < tau_out + self.clear_gap)
-        # on the path now: stop behind the circle where it is, crediting its own braking from w_j along the path
-        along = np.maximum(np.einsum("ji,ji->j", scene.obstacle_velocities[used], tangents[0, used]), 0.0)
+        velocities = scene.obstacle_velocities[used]
+        columns = np.arange(len(entry))
+        along_now = np.einsum("ji,ji->j", velocities, tangents[0, used])
+        along_in = np.einsum("ji,ji->j", velocities, tangents[entry, np.flatnonzero(used)])
         stopping, full_stop = v * v / (2.0 * self.braking), v * v / (2.0 * -scene.action_low[0])
-        h_now = arcs[0] - front - reach - self.buffer - stopping + along**2 / (2.0 * self.braking)
-        # on the path later: stop before the box (a conflict in it, while that is still possible), else before it;
+        # on the path now: stop behind the circle where it is, crediting its own braking from w_j along the path
+        along = np.where(now, np.maximum(along_now, 0.0), 0.0)
+        target = arcs[0, columns]
+        # merging ahead (enters the path later, moving along it): a virtual leader at s_in - w tau_in
+        merging = ~now & (along_in > self.merge_cosine * np.linalg.norm(velocities, axis=1))
+        virtual = s_in - along_in * tau_in
+        along = np.where(merging, along_in, along)
+        target = np.where(merging, virtual, target)
+        h_leader = target - front - reach - self.buffer - stopping + along**2 / (2.0 * self.braking)
+        # crossing later: stop before the box (a conflict in it, while that is still possible), else before it;
         # committed (cannot stop before the conflict even at full braking): keep moving
         to_conflict = s_in - front - reach
         h_conflict = to_conflict - self.buffer - stopping
@@ -170,9 +196,11 @@ class PathRows:
             to_box = scene.path_box_entry - front - scene.ego_radius
             before_box = (s_in > scene.path_box_entry) & (to_box >= full_stop)
             h_conflict = np.where(before_box, to_box - self.buffer - stopping, h_conflict)
-        h = np.where(now, h_now, h_conflict)
-        speeds = np.where(now, along, 0.0)
-        keep = relevant & (now | (to_conflict >= full_stop))
+        crossing = ~now & ~merging
+        h = np.where(crossing, h_conflict, h_leader)
+        speeds = np.where(crossing, 0.0, along)
+        # a merger virtually behind the ego's rear axle follows the ego: no row
+        keep = np.where(crossing, relevant & (to_conflict >= full_stop), now | (virtual > ego_arc))
         h, speeds = h[keep], speeds[keep]
         order = np.argsort(h, kind="stable")[: self.n_rows]
         h, speeds = h[order], speeds[order]
