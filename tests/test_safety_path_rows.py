@@ -26,7 +26,7 @@ def test_projection_on_a_polyline():
         np.array([[1.0, 2.0], [12.0, 3.0], [-2.0, -1.0]]), np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]])
     )
     np.testing.assert_allclose(arcs, [1.0, 13.0, -2.0])
-    np.testing.assert_allclose(laterals, [2.0, 2.0, 1.0])
+    np.testing.assert_allclose(laterals, [2.0, -2.0, -1.0])  # signed: positive to the left
     np.testing.assert_allclose(tangents, [[1.0, 0.0], [0.0, 1.0], [1.0, 0.0]])
 
 
@@ -127,3 +127,42 @@ def test_unknown_constraint_set_and_bad_settings_raise():
         PathRows(decay=0.0)
     with pytest.raises(ValueError, match="braking"):
         PathRows(braking=-1.0)
+
+
+def test_scene_validates_the_predictions():
+    base = scene(((30.0, 0.0, 0.0, 5.0),))
+    with pytest.raises(ValueError, match="obstacle_predictions"):
+        scene(((30.0, 0.0, 0.0, 5.0),), prediction_times=np.array([0.0, 1.0]), obstacle_predictions=np.zeros((2, 2, 2)))
+    with pytest.raises(ValueError, match="obstacle_predictions"):
+        scene(((30.0, 0.0, 0.0, 5.0),), prediction_times=np.array([0.5, 1.0]), obstacle_predictions=np.zeros((2, 3, 2)))
+    # a car parked beside the path that the scene predicts to pull into it gets a row; at constant velocity it does not
+    parked = scene(((30.0, 5.0, 0.0, 0.0),))
+    assert len(PathRows()(parked).h) == 0
+    times = np.array([0.0, 1.0, 2.0])
+    pulling_in = parked.obstacle_centers[None] + np.array([0.0, -2.5, -5.0])[:, None, None] * np.array([0.0, 1.0])
+    fields = {name: getattr(parked, name) for name in parked.__dataclass_fields__}
+    predicted = Scene(**{**fields, "prediction_times": times, "obstacle_predictions": pulling_in})
+    assert len(PathRows()(predicted).h) > 0
+    assert len(base.prediction_times) == 0
+
+
+def test_corridor_rows_keep_the_ego_in_its_lane():
+    # u_RL steers steadily to the left (into the next lane): the corridor rows steer back, the paper's rows do not
+    env = SyntheticSceneEnv(ego_state=(0.0, 0.0, 8.0, 0.0), vehicles=np.zeros((0, 4)), dt=0.1, max_steps=60)
+    settings = PathRows()
+    offsets = {}
+    for constraints in ("paper", "path"):
+        safety_filter, largest = SafetyFilter(constraints=constraints), 0.0
+        env.reset()
+        for _ in range(env.max_steps):
+            base = env.scene()
+            fields = {name: getattr(base, name) for name in base.__dataclass_fields__}
+            situation = Scene(**{**fields, "path_points": PATH})
+            result = safety_filter.solve(situation, situation.to_physical(np.array([0.2, -0.15])))
+            env.step(situation.to_normalized(result.action))
+            largest = max(largest, float(np.abs(project_on_polyline(situation.ego_circle_centers(), PATH)[1]).max()))
+        offsets[constraints] = largest
+    assert offsets["path"] <= settings.corridor_half_width + 0.05
+    assert offsets["paper"] > 3.0
+    assert len(settings.corridor_pairs(scene())) == 6
+    assert len(PathRows(corridor_half_width=None).corridor_pairs(scene())) == 0

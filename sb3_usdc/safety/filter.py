@@ -37,7 +37,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sb3_usdc.safety.constraints import ROAD_MODELS, TTCBFRows, normalize_rows, row_violation, select_pairs, ttcbf_rows
+from sb3_usdc.safety.constraints import (
+    ROAD_MODELS,
+    BarrierPairs,
+    TTCBFRows,
+    normalize_rows,
+    row_violation,
+    select_pairs,
+    ttcbf_rows,
+)
 from sb3_usdc.safety.cvxpy_backend import CvxpyQP
 from sb3_usdc.safety.path_rows import PathRows
 from sb3_usdc.safety.qp import BACKENDS, FEASIBILITY_TOL, ExactSoftQP, QPSolution, make_backend
@@ -47,6 +55,7 @@ CONSTRAINT_SETS = ("paper", "path")
 MARGIN_FORMS = ("multiplicative", "additive")
 SOFT_STEERINGS = ("road", "rl")
 STAGES = ("none", "hard", "relaxed", "soft", "emergency")
+BARRIER_FIELDS = ("offsets", "points", "velocities", "radii", "is_obstacle")
 
 
 def uncertainty_margin(gamma: float, dt: float, sigma_ju: float, form: str = "multiplicative", gain: float = 1.0) -> float:
@@ -292,7 +301,7 @@ class SafetyFilter:
         self.road_model = road_model
         self.backend_name = backend
         self.n_linearizations = n_linearizations
-        self.n_rows = (3 * n_obstacles if constraints == "paper" else self.path_rows.n_rows) + n_boundary
+        self.n_rows = 3 * n_obstacles + n_boundary if constraints == "paper" else self.path_rows.n_rows + n_boundary + 6
         self.soft_penalty = soft_penalty
         self.max_lateral_acceleration = max_lateral_acceleration
         self.soft_steering = soft_steering
@@ -384,20 +393,26 @@ class SafetyFilter:
         The exact TTCBF rows of ``scene`` for this filter's constraint set, and which of them are road rows.
 
         ``"paper"``: E24-E27 for the pairs of :func:`~sb3_usdc.safety.constraints.select_pairs`. ``"path"``: the
-        path rows (:class:`~sb3_usdc.safety.path_rows.PathRows`, ``h`` in m) followed by the paper's road rows with
-        the decay ``PathRows.road_decay``.
+        path rows (:class:`~sb3_usdc.safety.path_rows.PathRows`, ``h`` in m) followed by the paper's road rows and the
+        lane-corridor rows (:meth:`~sb3_usdc.safety.path_rows.PathRows.corridor_pairs`), both with the decay
+        ``PathRows.road_decay``.
 
         :return: the rows and the road mask, shape (k,)
         """
-        n_obstacles = self.n_obstacles if self.constraints == "paper" else 0
-        pairs = select_pairs(scene, n_obstacles, self.n_boundary, self.constant_velocity, self.road_model)
-        decay = self.decay if self.constraints == "paper" else self.path_rows.road_decay
-        rows = ttcbf_rows(scene.ego_state, pairs, scene.wheelbase, scene.dt, decay)
         if self.constraints == "paper":
-            return rows, ~pairs.is_obstacle
+            pairs = select_pairs(scene, self.n_obstacles, self.n_boundary, self.constant_velocity, self.road_model)
+            return ttcbf_rows(scene.ego_state, pairs, scene.wheelbase, scene.dt, self.decay), ~pairs.is_obstacle
+        kerbs = select_pairs(scene, 0, self.n_boundary, self.constant_velocity, self.road_model)
+        corridor = self.path_rows.corridor_pairs(scene)
+        road = BarrierPairs(
+            *(np.concatenate([getattr(kerbs, name), getattr(corridor, name)]) for name in BARRIER_FIELDS),
+            normals=np.concatenate([kerbs.normals, corridor.normals]),
+        )
+        road_rows = ttcbf_rows(scene.ego_state, road, scene.wheelbase, scene.dt, self.path_rows.road_decay)
         path = self.path_rows(scene)
-        road = np.concatenate([np.zeros(len(path.h), dtype=bool), ~pairs.is_obstacle])
-        return TTCBFRows(np.concatenate([path.h, rows.h]), np.concatenate([path.coefficients, rows.coefficients])), road
+        is_road = np.concatenate([np.zeros(len(path.h), dtype=bool), np.ones(len(road), dtype=bool)])
+        h = np.concatenate([path.h, road_rows.h])
+        return TTCBFRows(h, np.concatenate([path.coefficients, road_rows.coefficients])), is_road
 
     def _result(
         self, outcome: StageOutcome, target: np.ndarray, log: SolveLog, margin: float, n_rows: int, min_h: float

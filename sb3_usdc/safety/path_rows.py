@@ -10,7 +10,8 @@ For every obstacle circle ``j`` (centre ``c_j``, velocity ``w_j``, radius ``r_j`
 scene's ``obstacle_predictions``, else at constant velocity ``c_j + w_j tau`` at ``tau = 0, time_step, ..., horizon``)
 are projected on the ego's path (``Scene.path_points``;
 the straight line along the heading without one). The circle *occupies* the path where its centre is within
-``R_j = r_ego + r_j`` of the path, ahead of the ego's front circle. Circles that never occupy the path get no row
+``R_j = r_ego + r_j`` of the path shifted sideways by the ego's own offset from it (an ego that has drifted into the
+next lane meets the traffic there), ahead of the ego's front circle. Circles that never occupy the path get no row
 (traffic that does not cross the ego's path never constrains it, however fast it is). Otherwise, with arc lengths
 ``s`` along the path and ``s_f`` the ego's front circle:
 
@@ -45,7 +46,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sb3_usdc.safety.constraints import TTCBFRows
+from sb3_usdc.safety.constraints import BarrierPairs, TTCBFRows
 from sb3_usdc.safety.scene import Scene
 
 STRAIGHT_PATH_LENGTH = 200.0
@@ -78,8 +79,8 @@ def project_on_polyline(points: np.ndarray, polyline: np.ndarray) -> tuple[np.nd
 
     :param points: positions, shape (..., 2)
     :param polyline: vertices, shape (P, 2), P >= 2
-    :return: arc lengths from the first vertex, unsigned distances and unit tangents there, shapes (...), (...),
-        (..., 2)
+    :return: arc lengths from the first vertex, signed distances (positive to the left of the tangent,
+        ``t x (point - foot) > 0``) and unit tangents there, shapes (...), (...), (..., 2)
     """
     vectors = np.diff(polyline, axis=0)
     lengths = np.maximum(np.linalg.norm(vectors, axis=1), 1e-12)
@@ -93,8 +94,11 @@ def project_on_polyline(points: np.ndarray, polyline: np.ndarray) -> tuple[np.nd
     nearest = np.argmin(distances, axis=1)
     rows = np.arange(len(flat))
     arcs = np.concatenate(([0.0], np.cumsum(lengths)[:-1]))[nearest] + t[rows, nearest]
+    near_delta, near_tangent = delta[rows, nearest], tangents[nearest]
+    side = np.sign(near_tangent[:, 0] * near_delta[:, 1] - near_tangent[:, 1] * near_delta[:, 0])
     shape = points.shape[:-1]
-    return arcs.reshape(shape), distances[rows, nearest].reshape(shape), tangents[nearest].reshape(*shape, 2)
+    signed = np.where(side < 0.0, -1.0, 1.0) * distances[rows, nearest]
+    return arcs.reshape(shape), signed.reshape(shape), near_tangent.reshape(*shape, 2)
 
 
 @dataclass(frozen=True)
@@ -114,6 +118,8 @@ class PathRows:
     :param crossing_acceleration: acceleration of the ego's own crossing in the pass-first test (m/s^2)
     :param crossing_speed: top speed of that crossing (m/s)
     :param n_rows: most rows kept, those with the smallest ``h``
+    :param corridor_half_width: largest offset of an ego circle centre from the route's centre line (m) kept by the
+        lane-corridor rows (:meth:`corridor_pairs`); None: no corridor rows
     :param road_decay: ``lambda`` of the paper's road rows in the ``"path"`` constraint set (``SafetyFilter.decay`` is
         the paper rows'): with 0.1 the half-plane kerb row allows a lateral approach of only ``0.1 h / (2 dt s)``
         (1.8 m/s 4 m from the kerb at 10 Hz) and blocked the steering back into the lane after the box
@@ -130,6 +136,7 @@ class PathRows:
     crossing_acceleration: float = 2.5
     crossing_speed: float = 10.0
     n_rows: int = 6
+    corridor_half_width: float | None = 1.5
     road_decay: float = 0.5
 
     def __post_init__(self) -> None:
@@ -138,8 +145,36 @@ class PathRows:
         for name in ("braking", "horizon", "time_step", "crossing_acceleration", "crossing_speed"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"PathRows.{name} must be > 0, got {getattr(self, name)}")
+        if self.corridor_half_width is not None and not self.corridor_half_width > 0.0:
+            raise ValueError(f"PathRows.corridor_half_width must be > 0 or None, got {self.corridor_half_width}")
         if self.buffer < 0.0 or self.pass_gap < 0.0 or self.clear_gap < 0.0 or self.n_rows < 1:
             raise ValueError("PathRows.buffer, pass_gap and clear_gap must be >= 0 and n_rows >= 1")
+
+    def corridor_pairs(self, scene: Scene) -> BarrierPairs:
+        """
+        Lane-corridor rows: for every ego circle, the two half-plane road pairs (the paper's half-plane road rows,
+        :func:`~sb3_usdc.safety.constraints.barrier_derivatives`) of the lines parallel to the route's centre line at
+        ``corridor_half_width + r_ego`` on either side of the circle's closest path point. Their ``h >= 0`` keeps the
+        circle centre within ``corridor_half_width`` of the centre line: the filter steers only to stay in the route's
+        lane, never into the next lane or arm. None without a path in the scene (or with ``corridor_half_width=None``).
+        """
+        if self.corridor_half_width is None or len(scene.path_points) == 0:
+            return BarrierPairs(
+                np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0, dtype=bool), np.zeros((0, 2))
+            )
+        centres = scene.ego_circle_centers()
+        _, offsets, tangents = project_on_polyline(centres, scene.path_points)
+        left = np.stack([-tangents[:, 1], tangents[:, 0]], axis=1)  # unit normal to the left of the path
+        feet = centres - offsets[:, None] * left
+        reach = self.corridor_half_width + scene.ego_radius
+        return BarrierPairs(
+            offsets=np.tile(scene.ego_circle_offsets, 2),
+            points=np.concatenate([feet + reach * left, feet - reach * left]),
+            velocities=np.zeros((2 * len(centres), 2)),
+            radii=np.full(2 * len(centres), scene.ego_radius),
+            is_obstacle=np.zeros(2 * len(centres), dtype=bool),
+            normals=np.concatenate([-left, left]),
+        )
 
     def __call__(self, scene: Scene) -> TTCBFRows:
         """The path rows of ``scene``: ``h`` (m) and the coefficients of ``g`` in ``[1, a, t, a t, t^2]``."""
@@ -150,7 +185,7 @@ class PathRows:
             path = np.array([x, y]) + np.array([0.0, STRAIGHT_PATH_LENGTH])[:, None] * heading
         if len(scene.obstacle_centers) == 0:
             return TTCBFRows(np.zeros(0), np.zeros((0, 5)))
-        ego_arc = project_on_polyline(np.array([x, y]), path)[0]
+        ego_arc, ego_offset, _ = project_on_polyline(np.array([x, y]), path)
         front = ego_arc + scene.ego_circle_offsets.max()
         back = ego_arc + scene.ego_circle_offsets.min()
         if len(scene.prediction_times):
@@ -160,7 +195,7 @@ class PathRows:
             predicted = scene.obstacle_centers[None] + taus[:, None, None] * scene.obstacle_velocities[None]
         arcs, laterals, tangents = project_on_polyline(predicted, path)  # (T, J)
         reach = scene.ego_radius + scene.obstacle_radii  # R_j
-        occupied = (laterals < reach) & (arcs > front)
+        occupied = (np.abs(laterals - ego_offset) < reach) & (arcs > front)
         used = occupied.any(axis=0)
         if not used.any():
             return TTCBFRows(np.zeros(0), np.zeros((0, 5)))
