@@ -83,22 +83,24 @@ def project_on_polyline(points: np.ndarray, polyline: np.ndarray) -> tuple[np.nd
         ``t x (point - foot) > 0``) and unit tangents there, shapes (...), (...), (..., 2)
     """
     vectors = np.diff(polyline, axis=0)
-    lengths = np.maximum(np.linalg.norm(vectors, axis=1), 1e-12)
-    tangents = vectors / lengths[:, None]
+    lengths = np.maximum(np.hypot(vectors[:, 0], vectors[:, 1]), 1e-12)
+    tx, ty = vectors[:, 0] / lengths, vectors[:, 1] / lengths
     low, high = np.zeros(len(lengths)), lengths.copy()
     low[0], high[-1] = -np.inf, np.inf
     flat = points.reshape(-1, 2)
-    delta = flat[:, None, :] - polyline[None, :-1]
-    t = np.clip(np.einsum("ksi,si->ks", delta, tangents), low, high)
-    distances = np.linalg.norm(delta - t[..., None] * tangents, axis=-1)
-    nearest = np.argmin(distances, axis=1)
+    # (points, segments) in separate x and y arrays: several times faster than (points, segments, 2) with einsum
+    dx = flat[:, 0:1] - polyline[None, :-1, 0]
+    dy = flat[:, 1:2] - polyline[None, :-1, 1]
+    t = np.clip(dx * tx + dy * ty, low, high)
+    ex, ey = dx - t * tx, dy - t * ty
+    nearest = np.argmin(ex * ex + ey * ey, axis=1)
     rows = np.arange(len(flat))
-    arcs = np.concatenate(([0.0], np.cumsum(lengths)[:-1]))[nearest] + t[rows, nearest]
-    near_delta, near_tangent = delta[rows, nearest], tangents[nearest]
-    side = np.sign(near_tangent[:, 0] * near_delta[:, 1] - near_tangent[:, 1] * near_delta[:, 0])
+    ex, ey, t = ex[rows, nearest], ey[rows, nearest], t[rows, nearest]
+    near_tx, near_ty = tx[nearest], ty[nearest]
+    arcs = np.concatenate(([0.0], np.cumsum(lengths)[:-1]))[nearest] + t
+    signed = np.where(near_tx * ey - near_ty * ex < 0.0, -1.0, 1.0) * np.hypot(ex, ey)
     shape = points.shape[:-1]
-    signed = np.where(side < 0.0, -1.0, 1.0) * distances[rows, nearest]
-    return arcs.reshape(shape), signed.reshape(shape), near_tangent.reshape(*shape, 2)
+    return arcs.reshape(shape), signed.reshape(shape), np.stack([near_tx, near_ty], axis=-1).reshape(*shape, 2)
 
 
 @dataclass(frozen=True)
