@@ -18,6 +18,7 @@ Usage::
     python benchmarks/filter_speed.py --steps 300
     python benchmarks/filter_speed.py --steps 300 --no-env   # synthetic scenes only
     python benchmarks/filter_speed.py --steps 300 --estimator   # with the estimators before their changes
+    python benchmarks/filter_speed.py --steps 300 --constraints path   # our path rows instead of the paper's
 """
 
 from __future__ import annotations
@@ -209,9 +210,11 @@ def qp_latency(scenes: list[Scene], u_rl: np.ndarray) -> dict[str, list[tuple[fl
     return times
 
 
-def filter_latency(scenes: list[Scene], u_rl: np.ndarray, backend: str) -> tuple[list[tuple[float, float]], dict[str, int]]:
+def filter_latency(
+    scenes: list[Scene], u_rl: np.ndarray, backend: str, constraints: str = "paper"
+) -> tuple[list[tuple[float, float]], dict[str, int]]:
     """Whole :meth:`SafetyFilter.solve` (rows + QP ladder) per scene, and the stages used."""
-    flt = SafetyFilter(backend=backend)
+    flt = SafetyFilter(backend=backend, constraints=constraints)
     flt.solve(scenes[0], u_rl)
     times, stages = [], {}
     for scene in scenes:
@@ -302,6 +305,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=300, help="scenes / env steps per measurement")
     parser.add_argument("--no-env", action="store_true", help="synthetic scenes only")
     parser.add_argument("--estimator", action="store_true", help="add the uncertainty estimators before their speed-ups")
+    parser.add_argument("--constraints", choices=("paper", "path"), default="paper", help="the filter's constraint set")
     parser.add_argument(
         "--torch-threads", type=int, default=2, help="torch threads of the process (the filter's critic calls use one)"
     )
@@ -314,14 +318,17 @@ def main() -> None:
         sources["intersection"], observations = env_scenes(args.steps)
 
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
-    print(f"{os.cpu_count()} cores, load average {load}, torch threads {args.torch_threads} (wall-clock times)\n")
+    print(
+        f"{os.cpu_count()} cores, load average {load}, torch threads {args.torch_threads}, constraints "
+        f"{args.constraints!r} (wall-clock times)\n"
+    )
     print("| scenes | what | n | p50 (us) | p99 (us) | mean CPU (us) |\n|---|---|---|---|---|---|")
     for source, scenes in sources.items():
         for name, samples in qp_latency(scenes, u_rl).items():
             kind = "one soft QP" if name.endswith("soft stage") else "one hard QP"
             print(f"| {source} | {kind}, {name.removesuffix(', soft stage')} | {len(samples)} | {percentiles(samples)} |")
         for backend in ("fast", "cvxpy"):
-            samples, stages = filter_latency(scenes, u_rl, backend)
+            samples, stages = filter_latency(scenes, u_rl, backend, args.constraints)
             print(f"| {source} | filter step (rows + ladder), {backend} | {len(samples)} | {percentiles(samples)} |")
         print(f"| {source} | stages ({backend}) | {stages} | | | |")
 
@@ -341,7 +348,7 @@ def main() -> None:
         env = gym.make(ENV_ID)
         if mode is None:
             return env
-        env = HOCBFSafetyFilter(env, mode=mode, backend=backend)
+        env = HOCBFSafetyFilter(env, mode=mode, backend=backend, constraints=args.constraints)
         if estimator_class is not None:
             env.set_safety_estimator(usdc_estimator(env, estimator_class, np.random.default_rng(0)))
         return env
