@@ -6,7 +6,8 @@ baseline (``direct``) and in mode ``usdc`` with an untrained tiny USDC model att
 ``usdc`` executes ``u_RL`` at some interventions), once per constraint set (``--constraints``: the paper's rows,
 our path rows). Prints a Markdown table of collisions, off-road exits, arrivals, lane exits caused by the filter
 (the ego's centre more than 2 m from its route's centre line within 1 s of a step where the filter changed the
-steering), the smallest ``h`` of a hard/relaxed step and the ladder stages used.
+steering), the smallest ``h`` of a hard/relaxed step (and how many such steps had a row with ``h < 0``) and the ladder stages
+used.
 
 Policies (``u = [a_lon, delta_f]`` normalised; positive steering turns to the driver's right):
 
@@ -113,7 +114,7 @@ def run(policy_name: str, mode: str, episodes: int, filter_kwargs: dict, env_con
     if mode == "usdc":
         attach_model(env, tiny_model(env))
     outcomes, stages, steps, start = Counter(), Counter(), 0, time.perf_counter()
-    min_h, lane_exits, base = float("inf"), 0, env.unwrapped
+    min_h, negative, lane_exits, base = float("inf"), 0, 0, env.unwrapped
     for seed in range(episodes):
         obs, _ = env.reset(seed=seed)
         policy, rng = make_policy(env), np.random.default_rng(seed)
@@ -124,6 +125,7 @@ def run(policy_name: str, mode: str, episodes: int, filter_kwargs: dict, env_con
             stages[report["stage"]] += 1
             if report["stage"] in ("hard", "relaxed"):
                 min_h = min(min_h, report["min_h"])
+                negative += report["min_h"] < 0.0
             steered = abs(report["executed_action"][1] - report["rl_action"][1]) > 1e-3
             since_steering = 0 if steered else since_steering + 1
             lateral = path.project(base.vehicle.position[None])[1][0]
@@ -142,6 +144,7 @@ def run(policy_name: str, mode: str, episodes: int, filter_kwargs: dict, env_con
         "steps": steps,
         "seconds": time.perf_counter() - start,
         "min_h": min_h,
+        "negative": negative,
         "lane_exits": lane_exits,
     }
 
@@ -181,7 +184,8 @@ def main() -> None:
     settings = filter_kwargs or "defaults"
     print(f"{args.episodes} episodes per row (seeds 0-{args.episodes - 1}), default traffic, filter {settings}\n")
     print(
-        "| policy | mode | rows | collision | off-road | arrived | frozen | lane exits (filter) | min h hard/relaxed "
+        "| policy | mode | rows | collision | off-road | arrived | frozen | lane exits (filter) "
+        "| min h hard/relaxed (steps h < 0) "
         "| stages (none/hard/relaxed/soft/emergency) | s |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
@@ -194,7 +198,7 @@ def main() -> None:
                 stage_text = (
                     "-" if mode == "off" else "/".join(str(s[k]) for k in ("none", "hard", "relaxed", "soft", "emergency"))
                 )
-                min_h = "-" if mode == "off" or r["min_h"] == float("inf") else f"{r['min_h']:.2f}"
+                min_h = "-" if mode == "off" or r["min_h"] == float("inf") else f"{r['min_h']:.2f} ({r['negative']})"
                 print(
                     f"| {policy_name} | {mode} | {constraints} | {o['collision']} | {o['offroad']} | {o['arrived']} "
                     f"| {o['frozen']} | {r['lane_exits']} | {min_h} | {stage_text} | {r['seconds']:.0f} |",
