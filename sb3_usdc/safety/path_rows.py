@@ -212,13 +212,12 @@ class PathRows:
         cleared = travel_time(s_out + reach - back, v, self.crossing_acceleration, self.crossing_speed)
         relevant = (cleared + self.pass_gap > tau_in) & (arrival < tau_out + self.clear_gap)
         velocities = scene.obstacle_velocities[used]
-        columns = np.arange(len(entry))
         along_now = np.einsum("ji,ji->j", velocities, tangents[0, used])
         along_in = np.einsum("ji,ji->j", velocities, tangents[entry, np.flatnonzero(used)])
         stopping, full_stop = v * v / (2.0 * self.braking), v * v / (2.0 * -scene.action_low[0])
         # on the path now: stop behind the circle where it is, crediting its own braking from w_j along the path
         along = np.where(now, np.maximum(along_now, 0.0), 0.0)
-        target = arcs[0, columns]
+        target = arcs[0]
         # merging ahead (enters the path later, moving along it): a virtual leader at s_in - w tau_in
         merging = ~now & (along_in > self.merge_cosine * np.linalg.norm(velocities, axis=1))
         virtual = s_in - along_in * tau_in
