@@ -138,16 +138,19 @@ def test_mode_direct_always_filters_with_the_plain_margin():
     np.testing.assert_array_equal(info["safety"]["executed_action"], FULL_THROTTLE)
 
 
+@pytest.mark.parametrize("constraints", ["paper", "path"])
 @pytest.mark.parametrize(
     "cvar_rl, percentile, executed", [([3, 3, 1], 0.5, "rl-unsafe"), ([3, 1, 1], 0.5, "cbf"), ([3, 3, 3], 1.0, "cbf")]
 )
-def test_mode_usdc_votes_between_rl_and_cbf(cvar_rl, percentile, executed):
+def test_mode_usdc_votes_between_rl_and_cbf(cvar_rl, percentile, executed, constraints):
+    # the vote (E31) and the margin (E29-E30) work unchanged on the path rows (a stopped car 16 m ahead: hard QP)
     estimator = FakeEstimator(FULL_THROTTLE, cvar_rl, [2, 2, 2], sigma_ju=4.0, percentile=percentile)
-    env = HOCBFSafetyFilter(hard_env(), mode="usdc", estimator=estimator)
+    scene_env = hard_env() if constraints == "paper" else SyntheticSceneEnv(vehicles=((16.0, 0.0, 0.0, 0.0),), dt=0.1)
+    env = HOCBFSafetyFilter(scene_env, mode="usdc", estimator=estimator, constraints=constraints)
     env.reset()
     _, _, _, _, info = env.step(FULL_THROTTLE)
     report = info["safety"]
-    assert report["executed"] == executed and report["intervened"]
+    assert report["executed"] == executed and report["intervened"] and report["stage"] == "hard"
     assert report["vote_share"] == pytest.approx(np.mean(np.array(cvar_rl) >= 2))
     assert report["p"] == percentile and report["sigma_ju"] == 4.0
     assert report["margin"] == pytest.approx(uncertainty_margin(50.0, 0.1, 4.0))
