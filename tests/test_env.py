@@ -12,10 +12,10 @@ from highway_env.road.road import RoadNetwork
 from highway_env.vehicle.kinematics import Vehicle
 from stable_baselines3.common.env_checker import check_env
 
-from sb3_usdc.envs.traffic import JunctionIDMVehicle
 from sb3_usdc.envs import ENV_ID, ObservationLayout, UnsignalizedIntersectionEnv, fast_paths, register_envs
 from sb3_usdc.envs.intersection import CIRCLE_RADIUS, IntersectionAction, IntersectionObservation
 from sb3_usdc.envs.road import DrivableArea, FastRoadNetwork, IntersectionRoad, make_network, route_for
+from sb3_usdc.envs.traffic import JunctionIDMVehicle
 from sb3_usdc.envs.vehicles import IntersectionIDMVehicle
 from sb3_usdc.safety.scene import Scene
 

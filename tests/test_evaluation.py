@@ -9,8 +9,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from sb3_usdc import ENV_ID, USDC
-from sb3_usdc import evaluate
+from sb3_usdc import ENV_ID, USDC, evaluate
 from sb3_usdc.evaluate import evaluate_model
 from sb3_usdc.evaluation import EpisodeResult, aggregate_seeds, episode_outcome, format_table, table_rows, task_metrics
 
