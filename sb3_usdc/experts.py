@@ -19,6 +19,7 @@ from sb3_usdc.envs.road import BOX_HALF_SIZE
 from sb3_usdc.envs.traffic import (
     CIRCLE_OFFSETS,
     has_right_of_way,
+    idm_acceleration,
     is_committed,
     path_obstacles,
     predicted_circles,
@@ -298,9 +299,14 @@ class RuleBasedExpert(ScriptedDriver):
         self.yielding = not committed and self.must_yield(arc, speed, others, cruise)
         if self.yielding and max(to_line, 0.0) + self.jam_distance < gap:
             gap, leader_speed = max(to_line, 0.0) + self.jam_distance, 0.0  # stop at the line, not a jam distance before
-        acceleration = self.comfort_acceleration * (1.0 - (speed / cruise) ** 4)
-        if np.isfinite(gap):
-            ab = self.comfort_acceleration * self.comfort_deceleration
-            desired = self.jam_distance + speed * self.time_headway + speed * (speed - leader_speed) / (2.0 * np.sqrt(ab))
-            acceleration -= self.comfort_acceleration * (max(desired, 0.0) / max(gap, 0.05)) ** 2
+        acceleration = idm_acceleration(
+            speed,
+            cruise,
+            gap,
+            leader_speed,
+            self.comfort_acceleration,
+            self.comfort_deceleration,
+            self.jam_distance,
+            self.time_headway,
+        )
         return acceleration, self.steering()

@@ -8,7 +8,7 @@ from highway_env.vehicle.objects import Obstacle
 from sb3_usdc.envs import ENV_ID, register_envs
 from sb3_usdc.envs.junction import JunctionMap, travel_time
 from sb3_usdc.envs.road import make_network, route_for
-from sb3_usdc.envs.traffic import JunctionIDMVehicle, zone_conflict
+from sb3_usdc.envs.traffic import JunctionIDMVehicle, idm_acceleration, zone_conflict
 from sb3_usdc.experts import LaneFollower, RuleBasedExpert
 
 
@@ -201,3 +201,14 @@ def test_return_ordering_success_frozen_collision():
     assert returns["success"] > returns["frozen"] + 100.0
     assert returns["frozen"] > returns["collision"]
     assert returns["frozen"] < 0.0
+
+
+def test_idm_acceleration_by_hand():
+    # free road: a (1 - (v / v0)^delta)
+    assert idm_acceleration(5.0, 10.0, np.inf, 0.0, 2.0, 3.0, 2.0, 1.5) == pytest.approx(2.0 * (1 - 0.5**4))
+    # standing behind a standing leader at the jam distance: s* = s0, so a (1 - 0) - a (s0 / s0)^2 = 0
+    assert idm_acceleration(0.0, 10.0, 2.0, 0.0, 2.0, 3.0, 2.0, 1.5) == pytest.approx(0.0)
+    # v = 10, v_lead = 5, s = 20: s* = 2 + 15 + 10 * 5 / (2 sqrt(6)) = 27.206...
+    desired = 2.0 + 15.0 + 50.0 / (2 * np.sqrt(6.0))
+    expected = 2.0 * (1 - 1.0) - 2.0 * (desired / 20.0) ** 2
+    assert idm_acceleration(10.0, 10.0, 20.0, 5.0, 2.0, 3.0, 2.0, 1.5) == pytest.approx(expected)

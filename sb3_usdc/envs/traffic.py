@@ -66,6 +66,42 @@ FOE_CRUISE_SPEED = 6.0
 faster (m/s)."""
 
 
+def idm_acceleration(
+    speed: float,
+    target_speed: float,
+    gap: float,
+    leader_speed: float,
+    acceleration: float,
+    deceleration: float,
+    jam_distance: float,
+    time_headway: float,
+    delta: float = 4.0,
+) -> float:
+    """
+    The Intelligent Driver Model with a gap measured from the front bumper (``gap = inf``: free road).
+
+    ``a (1 - (v / v0)^delta) - a (s* / s)^2`` with ``s* = s0 + v T + v (v - v_lead) / (2 sqrt(a b))``.
+
+    :param speed: own speed ``v`` (m/s)
+    :param target_speed: desired speed ``v0`` (m/s; zero or less means: stop)
+    :param gap: gap ``s`` to the leader (m)
+    :param leader_speed: the leader's speed along the path (m/s)
+    :param acceleration: maximum acceleration ``a`` (m/s^2)
+    :param deceleration: comfortable deceleration ``b`` (m/s^2, > 0)
+    :param jam_distance: standstill gap ``s0`` (m)
+    :param time_headway: time headway ``T`` (s)
+    :param delta: acceleration exponent
+    :return: the acceleration (m/s^2), not clipped
+    """
+    free = 1.0 - (speed / max(target_speed, 1e-3)) ** delta
+    if not np.isfinite(gap):
+        return acceleration * free
+    desired = (
+        jam_distance + speed * time_headway + speed * (speed - leader_speed) / (2.0 * np.sqrt(acceleration * deceleration))
+    )
+    return acceleration * free - acceleration * (max(desired, 0.0) / max(gap, 0.05)) ** 2
+
+
 def predicted_circles(circles: np.ndarray, velocities: np.ndarray) -> np.ndarray:
     """
     Circle centres at constant velocity after each of :data:`PREDICTION_TIMES`.
@@ -335,16 +371,18 @@ class JunctionIDMVehicle(IntersectionIDMVehicle):
         self.follow_road()
         steering = self.steering_control(self.target_lane_index)
         leader = self.road.traffic.leader(self)
-        acceleration = self.COMFORT_ACC_MAX * (1.0 - (self.speed / max(self.target_speed, 1e-3)) ** self.DELTA)
-        if leader is not None:
-            gap, leader_speed = leader
-            ab = -self.COMFORT_ACC_MAX * self.COMFORT_ACC_MIN
-            desired = (
-                self.JAM_DISTANCE
-                + self.speed * self.TIME_WANTED
-                + self.speed * (self.speed - leader_speed) / (2 * np.sqrt(ab))
-            )
-            acceleration -= self.COMFORT_ACC_MAX * (max(desired, 0.0) / max(gap, 0.05)) ** 2
+        gap, leader_speed = leader if leader is not None else (np.inf, 0.0)
+        acceleration = idm_acceleration(
+            self.speed,
+            self.target_speed,
+            gap,
+            leader_speed,
+            self.COMFORT_ACC_MAX,
+            -self.COMFORT_ACC_MIN,
+            self.JAM_DISTANCE,
+            self.TIME_WANTED,
+            self.DELTA,
+        )
         acceleration = min(max(acceleration, -self.ACC_MAX), self.ACC_MAX)
         Vehicle.act(self, {"steering": steering, "acceleration": acceleration})
 
