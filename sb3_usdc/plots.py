@@ -2,7 +2,8 @@
 
 ``python -m sb3_usdc.plots curves logs/usdc/Intersection-v0_1 logs/usdc/Intersection-v0_2 --out curves.png``
 reads SB3 ``Monitor`` files (``*.monitor.csv``, written by rl-zoo3 and by ``Monitor(env, filename)``) and draws
-collision, frozen and success rate and episode reward against environment steps: the mean over seeds and a 95 %
+collision, frozen and success rate and episode reward against training episodes (``--x steps``: environment steps),
+as the paper's Fig. 4: the mean over seeds and a 95 %
 interval (normal approximation of the mean over seeds, ``1.96 * std / sqrt(n_seeds)``).
 """
 
@@ -60,14 +61,25 @@ def binned_curve(steps: np.ndarray, values: np.ndarray, grid: np.ndarray, window
     return out
 
 
-def plot_learning_curves(run_dirs: list[Path], out: Path, window: int = 50, points: int = 100) -> Path:
-    """Fig. 4: the four curves, mean and 95 % interval over the given runs (seeds)."""
+AXES = {"episodes": "training episodes", "steps": "environment steps"}
+
+
+def plot_learning_curves(run_dirs: list[Path], out: Path, window: int = 50, points: int = 100, axis: str = "episodes") -> Path:
+    """
+    Fig. 4: the four curves, mean and 95 % interval over the given runs (seeds).
+
+    :param axis: ``"episodes"`` (the paper's Fig. 4 axis) or ``"steps"`` (environment steps)
+    """
+    if axis not in AXES:
+        raise ValueError(f"axis must be one of {sorted(AXES)}, got {axis!r}")
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     runs = [read_monitor(Path(d)) for d in run_dirs]
+    if axis == "episodes":
+        runs = [{**run, "t_steps": np.arange(1, len(run["r"]) + 1)} for run in runs]
     # from the step where every run has finished an episode (no empty windows) to where the shortest run ends
     grid = np.linspace(max(run["t_steps"][0] for run in runs), min(run["t_steps"][-1] for run in runs), points)
     fig, axes = plt.subplots(1, 4, figsize=(16, 3.5))
@@ -78,7 +90,7 @@ def plot_learning_curves(run_dirs: list[Path], out: Path, window: int = 50, poin
         ax.plot(grid, mean)
         ax.fill_between(grid, mean - half, mean + half, alpha=0.3)
         ax.set_title(title)
-        ax.set_xlabel("environment steps")
+        ax.set_xlabel(AXES[axis])
     fig.suptitle(f"mean and 95 % interval over {len(runs)} seed(s), moving window of {window} episodes")
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -133,13 +145,14 @@ def main(argv: list[str] | None = None) -> None:
     curves.add_argument("runs", nargs="+", type=Path)
     curves.add_argument("--out", type=Path, default=Path("learning_curves.png"))
     curves.add_argument("--window", type=int, default=50)
+    curves.add_argument("--x", choices=sorted(AXES), default="episodes", help="x-axis (default: episodes, as Fig. 4)")
     timeline = sub.add_parser("timeline", help="uncertainty timeline from a JSON list of step records")
     timeline.add_argument("steps", type=Path)
     timeline.add_argument("--out", type=Path, default=Path("timeline.png"))
     timeline.add_argument("--dt", type=float, default=0.1)
     args = parser.parse_args(argv)
     if args.command == "curves":
-        print(plot_learning_curves(args.runs, args.out, args.window))
+        print(plot_learning_curves(args.runs, args.out, args.window, axis=args.x))
     else:
         print(plot_uncertainty_timeline(json.loads(args.steps.read_text()), args.out, args.dt))
 

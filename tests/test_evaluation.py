@@ -145,6 +145,10 @@ def test_learning_curves_from_monitor_files(tmp_path):
     assert np.all(data["success"] + data["collision"] + data["frozen"] == 1)
     out = plot_learning_curves([tmp_path / "run0", tmp_path / "run1"], tmp_path / "curves.png", window=5)
     assert out.exists() and out.stat().st_size > 1000
+    steps = plot_learning_curves([tmp_path / "run0"], tmp_path / "steps.png", window=5, axis="steps")
+    assert steps.exists()
+    with pytest.raises(ValueError, match="axis"):
+        plot_learning_curves([tmp_path / "run0"], tmp_path / "x.png", axis="seconds")
 
 
 def test_expert_row(tmp_path, capsys):
