@@ -200,27 +200,36 @@ class RuleBasedExpert(ScriptedDriver):
             if v is not ego and np.linalg.norm(v.position - ego.position) < self.perception_distance
         ]
 
-    def possible_routes(self, vehicle) -> list[RoutePath]:
-        """The routes ``vehicle`` may be driving, as its lane and (inside the box) its position and heading tell."""
+    def possible_routes(self, others: list) -> list[list[tuple[RoutePath, float]]]:
+        """
+        The routes each vehicle may be driving, as its lane and (inside the box) its position and heading tell, with
+        its arc length along each (one projection of all positions on all routes).
+
+        :return: per vehicle, its candidate routes and the arc length of its centre on them
+        """
         junction = self.base.junction
-        keys = list(junction.possible_routes(vehicle.lane_index))
-        if np.all(np.abs(vehicle.position) <= BOX_HALF_SIZE):
-            arcs, distances = junction.project_all(vehicle.position[None])
-            for row, key in enumerate(junction.keys):
-                path = junction.paths[key]
-                if distances[row, 0] < ROUTE_MATCH_DISTANCE and path.box_entry <= arcs[row, 0] <= path.box_exit:
-                    tangent = path.tangent_at(arcs[row])[0]
-                    if abs(utils.wrap_to_pi(np.arctan2(tangent[1], tangent[0]) - vehicle.heading)) < ROUTE_MATCH_HEADING:
-                        keys.append(key)
-        return [junction.paths[key] for key in dict.fromkeys(keys)]
+        positions = np.array([v.position for v in others]).reshape(-1, 2)
+        arcs, distances = junction.project_all(positions)
+        candidates = []
+        for k, vehicle in enumerate(others):
+            keys = list(junction.possible_routes(vehicle.lane_index))
+            if np.all(np.abs(vehicle.position) <= BOX_HALF_SIZE):
+                for row, key in enumerate(junction.keys):
+                    path = junction.paths[key]
+                    if distances[row, k] < ROUTE_MATCH_DISTANCE and path.box_entry <= arcs[row, k] <= path.box_exit:
+                        tangent = path.tangent_at(arcs[row, k : k + 1])[0]
+                        if abs(utils.wrap_to_pi(np.arctan2(tangent[1], tangent[0]) - vehicle.heading)) < ROUTE_MATCH_HEADING:
+                            keys.append(key)
+            candidates.append([(junction.paths[key], float(arcs[junction.index[key], k])) for key in dict.fromkeys(keys)])
+        return candidates
 
     def must_yield(self, arc: float, speed: float, others: list, cruise: float) -> bool:
         """Whether a vehicle with the right of way could occupy a conflict zone while the ego crosses at ``cruise``."""
         path, junction = self.path, self.base.junction
-        for vehicle in others:
+        candidates = self.possible_routes(others)
+        for k, vehicle in enumerate(others):
             foe_speed = max(float(vehicle.speed), 0.0)
-            for foe_path in self.possible_routes(vehicle):
-                foe_arc = float(foe_path.project(vehicle.position[None])[0][0])
+            for foe_path, foe_arc in candidates[k]:
                 committed = is_committed(foe_path, foe_arc, foe_speed)
                 if not (committed or has_right_of_way(path, arc, speed, foe_path, foe_arc, foe_speed)):
                     continue
@@ -237,20 +246,21 @@ class RuleBasedExpert(ScriptedDriver):
                     cruise,
                 ):
                     continue
-                if not committed and foe_speed < HELD_SPEED and self._is_held(vehicle, foe_path, foe_arc, others):
+                if not committed and foe_speed < HELD_SPEED and self._is_held(k, foe_path, foe_arc, others, candidates):
                     continue  # it waits at its stop line for someone else, and will not pull out in front of the ego
                 return True
         return False
 
-    def _is_held(self, foe, foe_path: RoutePath, foe_arc: float, others: list) -> bool:
-        """Whether a waiting foe must itself give way to a third vehicle now (the road rules, from perception)."""
+    def _is_held(
+        self, foe: int, foe_path: RoutePath, foe_arc: float, others: list, candidates: list[list[tuple[RoutePath, float]]]
+    ) -> bool:
+        """Whether waiting foe ``others[foe]`` must itself give way to a third vehicle now (road rules, perception)."""
         junction = self.base.junction
-        for third in others:
-            if third is foe:
+        for k, third in enumerate(others):
+            if k == foe:
                 continue
             third_speed = max(float(third.speed), 0.0)
-            for third_path in self.possible_routes(third):
-                third_arc = float(third_path.project(third.position[None])[0][0])
+            for third_path, third_arc in candidates[k]:
                 if (
                     is_committed(third_path, third_arc, third_speed)
                     or has_right_of_way(foe_path, foe_arc, 0.0, third_path, third_arc, third_speed)
