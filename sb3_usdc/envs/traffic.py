@@ -272,8 +272,8 @@ class JunctionTraffic:
         velocities = np.array([v.velocity for v in members]).reshape(n, 2)
         speeds = np.array([max(v.speed, 0.0) for v in members])
         circles = centres[:, None, :] + CIRCLE_OFFSETS[None, :, None] * directions[:, None, :]
-        centre_arcs, _ = self.junction.project_all(centres)
-        arcs = centre_arcs[rows, np.arange(n)]
+        circle_arcs, circle_laterals = self.junction.project_all(circles.reshape(-1, 2))  # (routes, 3 n)
+        arcs = circle_arcs[rows, 3 * np.arange(n) + 1]  # the middle circle is the centre
         in_box = np.array(
             [arc + Vehicle.LENGTH / 2 >= p.box_entry and arc <= p.box_exit for arc, p in zip(arcs, paths, strict=True)]
         )
@@ -294,9 +294,8 @@ class JunctionTraffic:
         # car visibly takes the space; one that enters fast without the right of way is not anticipated)
         predicted = in_box & (is_commanded | (speeds < UNEXPECTED_SPEED))
         future = predicted_circles(circles[predicted], velocities[predicted])
-        points = np.concatenate([circles.reshape(-1, 2), future.reshape(-1, 2)])
-        all_arcs, all_laterals = self.junction.project_all(points) if n else (np.zeros((0, 0)), np.zeros((0, 0)))
-        current, shape = 3 * n, future.shape[:-1]
+        future_arcs, future_laterals = self.junction.project_all(future.reshape(-1, 2))
+        shape = future.shape[:-1]
         gaps = np.full((n, n), np.inf)
         lead_speeds = np.zeros((n, n))
         for i in commanded:
@@ -304,12 +303,12 @@ class JunctionTraffic:
             gaps[i], lead_speeds[i] = path_obstacles(
                 paths[i],
                 arcs[i],
-                all_arcs[row, :current].reshape(n, 3),
-                all_laterals[row, :current].reshape(n, 3),
+                circle_arcs[row].reshape(n, 3),
+                circle_laterals[row].reshape(n, 3),
                 velocities,
                 predicted,
-                all_arcs[row, current:].reshape(shape),
-                all_laterals[row, current:].reshape(shape),
+                future_arcs[row].reshape(shape),
+                future_laterals[row].reshape(shape),
             )
             gaps[i, i] = np.inf
         # Reaction time to the ego: drivers respond to one another at once (the junction model coordinates them), to an
