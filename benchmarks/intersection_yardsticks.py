@@ -32,7 +32,8 @@ import numpy as np
 
 from sb3_usdc.envs import ENV_ID, register_envs
 from sb3_usdc.envs.road import BOX_HALF_SIZE
-from sb3_usdc.experts import LaneFollower, RuleBasedExpert
+from sb3_usdc.evaluate import SCRIPTED_POLICIES
+from sb3_usdc.experts import LaneFollower
 
 TASKS = ("left", "straight", "right")
 
@@ -135,12 +136,7 @@ def drivers(episodes: int, seed: int, policy_frequency: int, names: list[str]) -
         for task in TASKS:
             env = make({"task": task, "policy_frequency": policy_frequency})
             rng = np.random.default_rng(seed)
-            if name == "expert":
-                driver = RuleBasedExpert(env)
-            elif name == "never-yield":
-                driver = LaneFollower(env)
-            else:
-                driver = None
+            driver = SCRIPTED_POLICIES[name][1](env) if name in SCRIPTED_POLICIES else None  # else: random actions
             counts, returns, causes = Counter(), defaultdict(list), Counter()
             start = time.perf_counter()
             for episode in range(episodes):

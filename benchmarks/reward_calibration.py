@@ -22,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 
 from sb3_usdc.envs import ENV_ID, register_envs
-from sb3_usdc.experts import LaneFollower, RuleBasedExpert
+from sb3_usdc.evaluate import SCRIPTED_POLICIES
 
 TASKS = ("left", "straight", "right")
 
@@ -35,8 +35,7 @@ def rollouts(episodes: int, policy_frequency: int, seed: int) -> list[dict]:
         env = gym.make(ENV_ID, config={"task": task, "policy_frequency": policy_frequency})
         weight = env.unwrapped.reward_weights["destination_reward_weight"]
         for name in ("expert", "never-yield", "random"):
-            driver = {"expert": RuleBasedExpert, "never-yield": LaneFollower}.get(name)
-            driver = driver(env) if driver else None
+            driver = SCRIPTED_POLICIES[name][1](env) if name in SCRIPTED_POLICIES else None  # else: random actions
             rng = np.random.default_rng(seed)
             for episode in range(episodes):
                 obs, _ = env.reset(seed=seed + episode)
