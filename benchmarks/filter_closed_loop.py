@@ -159,7 +159,7 @@ def main() -> None:
     parser.add_argument("--static", action="store_true", help="static obstacles in the derivatives (constant_velocity=False)")
     parser.add_argument("--soft-steering", choices=("road", "rl"), default=None, help="steering of the soft stage")
     parser.add_argument("--model", default=None, help="USDC zip: adds the policies model-left/-straight/-right")
-    parser.add_argument("--constraints", nargs="+", default=["paper"], choices=["paper", "path"], help="constraint sets")
+    parser.add_argument("--constraints", nargs="+", default=["path"], choices=["paper", "path"], help="constraint sets")
     parser.add_argument("--policy-frequency", type=int, default=None, help="policy Hz (default: the env's, 5)")
     args = parser.parse_args()
     torch.set_num_threads(1)

@@ -18,7 +18,7 @@ Usage::
     python benchmarks/filter_speed.py --steps 300
     python benchmarks/filter_speed.py --steps 300 --no-env   # synthetic scenes only
     python benchmarks/filter_speed.py --steps 300 --estimator   # with the estimators before their changes
-    python benchmarks/filter_speed.py --steps 300 --constraints path   # our path rows instead of the paper's
+    python benchmarks/filter_speed.py --steps 300 --constraints paper   # the paper's rows instead of our path rows
 """
 
 from __future__ import annotations
@@ -186,10 +186,10 @@ def qp_latency(scenes: list[Scene], u_rl: np.ndarray) -> dict[str, list[tuple[fl
     """
     Time of one hard-QP solve per back-end on every scene where the rows bind, split by feasibility, and of one
     soft solve (the ladder's next stage: steering of ``u_RL``, ``a_min <= a <= a_RL``) where the hard QP is
-    infeasible.
+    infeasible. The paper's rows (E24-E27), whose QPs :func:`binding_problem` builds.
     """
-    reference = SafetyFilter()
-    filters = {name: SafetyFilter(backend=name) for name in ("fast", "cvxpy")}
+    reference = SafetyFilter(constraints="paper")
+    filters = {name: SafetyFilter(constraints="paper", backend=name) for name in ("fast", "cvxpy")}
     backends = {name: flt.backend for name, flt in filters.items()}
     times: dict[str, list[tuple[float, float]]] = {}
     for scene in scenes:
@@ -211,7 +211,7 @@ def qp_latency(scenes: list[Scene], u_rl: np.ndarray) -> dict[str, list[tuple[fl
 
 
 def filter_latency(
-    scenes: list[Scene], u_rl: np.ndarray, backend: str, constraints: str = "paper"
+    scenes: list[Scene], u_rl: np.ndarray, backend: str, constraints: str = "path"
 ) -> tuple[list[tuple[float, float]], dict[str, int]]:
     """Whole :meth:`SafetyFilter.solve` (rows + QP ladder) per scene, and the stages used."""
     flt = SafetyFilter(backend=backend, constraints=constraints)
@@ -305,7 +305,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=300, help="scenes / env steps per measurement")
     parser.add_argument("--no-env", action="store_true", help="synthetic scenes only")
     parser.add_argument("--estimator", action="store_true", help="add the uncertainty estimators before their speed-ups")
-    parser.add_argument("--constraints", choices=("paper", "path"), default="paper", help="the filter's constraint set")
+    parser.add_argument("--constraints", choices=("paper", "path"), default="path", help="the filter's constraint set")
     parser.add_argument(
         "--torch-threads", type=int, default=2, help="torch threads of the process (the filter's critic calls use one)"
     )

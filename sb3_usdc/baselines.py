@@ -13,6 +13,10 @@ name           algorithm  configuration                        evaluated with (`
 =============  =========  ===================================  ===========================================
 
 Runs go to ``logs/<algo>/sb3_usdc-Intersection-v0_<id>/`` (rl-zoo3's layout); extra arguments are passed to rl-zoo3.
+
+``--demonstrations N`` (not in the paper, off by default; label such runs "+ expert data" in every table) adds
+:class:`~sb3_usdc.common.demonstrations.DemonstrationCallback` to the YAML's callbacks: N episodes of the rule-based
+expert in a second buffer, half of every batch drawn from it (RLPD-style).
 """
 
 from __future__ import annotations
@@ -20,6 +24,10 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+
+import yaml
+
+from sb3_usdc.envs import ENV_ID
 
 HYPERPARAMS = Path("hyperparams")  # the repository's folder: run from the repository root, or pass --conf-dir
 BASELINES = {
@@ -31,8 +39,16 @@ BASELINES = {
 }
 
 
-def zoo_arguments(name: str, seed: int, steps: int | None, conf_dir: Path = HYPERPARAMS) -> list[str]:
-    """The rl-zoo3 ``train`` arguments that train baseline ``name``."""
+def zoo_arguments(name: str, seed: int, steps: int | None, conf_dir: Path = HYPERPARAMS, demonstrations: int = 0) -> list[str]:
+    """
+    The rl-zoo3 ``train`` arguments that train baseline ``name``.
+
+    :param name: one of :data:`BASELINES` but ``dir-cbf``
+    :param seed: training seed
+    :param steps: training budget in environment steps (``None``: the YAML's ``n_timesteps``)
+    :param conf_dir: folder of the YAML files
+    :param demonstrations: episodes of expert demonstrations mixed into every batch (0: none, the paper's setting)
+    """
     if name not in BASELINES:
         raise ValueError(f"unknown baseline {name!r}, expected one of {sorted(BASELINES)}")
     if name == "dir-cbf":
@@ -41,7 +57,16 @@ def zoo_arguments(name: str, seed: int, steps: int | None, conf_dir: Path = HYPE
     if not (conf_dir / conf).is_file():
         raise ValueError(f"{conf_dir / conf} not found: run from the repository root or pass --conf-dir")
     args = ["--algo", algo, "--env", "sb3_usdc/Intersection-v0", "--conf-file", str(conf_dir / conf), "--seed", str(seed)]
-    return [*args, "-n", str(steps)] if steps else args
+    if steps:
+        args += ["-n", str(steps)]
+    if demonstrations < 0:
+        raise ValueError(f"demonstrations must be >= 0, got {demonstrations}")
+    if demonstrations:
+        callbacks = yaml.safe_load((conf_dir / conf).read_text())[ENV_ID].get("callback") or []
+        callbacks = callbacks if isinstance(callbacks, list) else [callbacks]
+        demo = {"sb3_usdc.common.demonstrations.DemonstrationCallback": {"n_episodes": demonstrations}}
+        args += ["-params", f"callback:{[*callbacks, demo]!r}"]  # rl-zoo3 evaluates the value
+    return args
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -50,11 +75,19 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--steps", type=int, default=None, help="training budget (default: the YAML's n_timesteps)")
     parser.add_argument("--conf-dir", type=Path, default=HYPERPARAMS, help="folder of the YAML files")
+    parser.add_argument(
+        "--demonstrations", type=int, default=0, help="episodes of expert data mixed into every batch (not in the paper)"
+    )
     args, zoo_extra = parser.parse_known_args(argv)
     try:
-        zoo_args = zoo_arguments(args.name, args.seed, args.steps, args.conf_dir)
+        zoo_args = zoo_arguments(args.name, args.seed, args.steps, args.conf_dir, args.demonstrations)
     except ValueError as error:
         parser.error(str(error))
+    for flag in ("-params", "--hyperparams"):
+        if flag in zoo_extra and "-params" in zoo_args:  # one -params list: rl-zoo3 keeps only the last one given
+            i = zoo_args.index("-params")
+            zoo_extra.insert(zoo_extra.index(flag) + 1, zoo_args[i + 1])
+            del zoo_args[i : i + 2]
     sys.argv = ["rl_zoo3.train", *zoo_args, *zoo_extra]
     from sb3_usdc.train import main as train
 

@@ -32,14 +32,14 @@ from tqdm.auto import tqdm
 
 from sb3_usdc.envs import ENV_ID, register_envs
 from sb3_usdc.evaluation import EpisodeResult, aggregate_seeds, episode_outcome, format_table, table_rows, write_results
-from sb3_usdc.experts import LaneFollower, RuleBasedExpert
+from sb3_usdc.experts import DRIVERS
 from sb3_usdc.zoo import ALGORITHMS
 
 TASKS = ("left", "straight", "right")
 FILTER_MODES = ("off", "usdc", "direct")
 SCRIPTED_POLICIES = {
-    "expert": ("Rule-based expert (not in the paper)", RuleBasedExpert),
-    "never-yield": ("Never-yield lane follower (not in the paper)", LaneFollower),
+    "expert": ("Rule-based expert (not in the paper)", DRIVERS["expert"]),
+    "never-yield": ("Never-yield lane follower (not in the paper)", DRIVERS["never-yield"]),
 }
 
 

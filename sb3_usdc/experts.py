@@ -320,3 +320,7 @@ class RuleBasedExpert(ScriptedDriver):
             self.time_headway,
         )
         return acceleration, self.steering()
+
+
+DRIVERS = {"expert": RuleBasedExpert, "never-yield": LaneFollower}
+"""The scripted drivers by name (``python -m sb3_usdc.evaluate --policy NAME``, demonstrations): ``env -> driver``."""

@@ -1,10 +1,11 @@
 """Figures: learning curves over seeds (paper Fig. 4) and the per-episode uncertainty timeline (the paper's case study).
 
 ``python -m sb3_usdc.plots curves logs/usdc/Intersection-v0_1 logs/usdc/Intersection-v0_2 --out curves.png``
-reads SB3 ``Monitor`` files (``*.monitor.csv``, written by rl-zoo3 and by ``Monitor(env, filename)``) and draws
-collision, frozen and success rate and episode reward against training episodes (``--x steps``: environment steps),
-as the paper's Fig. 4: the mean over seeds and a 95 %
-interval (normal approximation of the mean over seeds, ``1.96 * std / sqrt(n_seeds)``).
+(or ``curves USDC=run1,run2 DSAC=run3,run4`` for several methods in one figure) reads SB3 ``Monitor`` files
+(``*.monitor.csv``, written by rl-zoo3 and by ``Monitor(env, filename)``) and draws collision, frozen and success rate
+and episode reward against training episodes (``--x steps``: environment steps), as the paper's Fig. 4: the mean over
+seeds and a 95 % interval (normal approximation of the mean over seeds, ``1.96 * std / sqrt(n_seeds)``).
+``python -m sb3_usdc.plots summary RUN --every 200`` prints a run's training outcomes per block of episodes.
 """
 
 from __future__ import annotations
@@ -64,10 +65,17 @@ def binned_curve(steps: np.ndarray, values: np.ndarray, grid: np.ndarray, window
 AXES = {"episodes": "training episodes", "steps": "environment steps"}
 
 
-def plot_learning_curves(run_dirs: list[Path], out: Path, window: int = 50, points: int = 100, axis: str = "episodes") -> Path:
+def plot_learning_curves(
+    run_dirs: list[Path] | dict[str, list[Path]],
+    out: Path,
+    window: int = 50,
+    points: int = 100,
+    axis: str = "episodes",
+) -> Path:
     """
-    Fig. 4: the four curves, mean and 95 % interval over the given runs (seeds).
+    Fig. 4: the four curves, mean and 95 % interval over the runs (seeds) of each method, all methods in one figure.
 
+    :param run_dirs: the runs of one method, or ``{method label: its runs}``
     :param axis: ``"episodes"`` (the paper's Fig. 4 axis) or ``"steps"`` (environment steps)
     """
     if axis not in AXES:
@@ -77,26 +85,59 @@ def plot_learning_curves(run_dirs: list[Path], out: Path, window: int = 50, poin
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    runs = [read_monitor(Path(d)) for d in run_dirs]
-    if axis == "episodes":
-        runs = [{**run, "t_steps": np.arange(1, len(run["r"]) + 1)} for run in runs]
-    # from the step where every run has finished an episode (no empty windows) to where the shortest run ends
-    grid = np.linspace(max(run["t_steps"][0] for run in runs), min(run["t_steps"][-1] for run in runs), points)
-    fig, axes = plt.subplots(1, 4, figsize=(16, 3.5))
-    for ax, (key, title) in zip(axes, CURVES, strict=True):
-        curves = np.array([binned_curve(run["t_steps"], run[key], grid, window) for run in runs])
-        mean = np.nanmean(curves, axis=0)
-        half = 1.96 * np.nanstd(curves, axis=0) / np.sqrt(len(runs))
-        ax.plot(grid, mean)
-        ax.fill_between(grid, mean - half, mean + half, alpha=0.3)
-        ax.set_title(title)
-        ax.set_xlabel(AXES[axis])
-    fig.suptitle(f"mean and 95 % interval over {len(runs)} seed(s), moving window of {window} episodes")
+    groups = run_dirs if isinstance(run_dirs, dict) else {"": list(run_dirs)}
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.8))
+    for label, dirs in groups.items():
+        runs = [read_monitor(Path(d)) for d in dirs]
+        if axis == "episodes":
+            runs = [{**run, "t_steps": np.arange(1, len(run["r"]) + 1)} for run in runs]
+        # from the step where every run has finished an episode (no empty windows) to where the shortest run ends
+        grid = np.linspace(max(run["t_steps"][0] for run in runs), min(run["t_steps"][-1] for run in runs), points)
+        for ax, (key, title) in zip(axes, CURVES, strict=True):
+            curves = np.array([binned_curve(run["t_steps"], run[key], grid, window) for run in runs])
+            mean = np.nanmean(curves, axis=0)
+            half = 1.96 * np.nanstd(curves, axis=0) / np.sqrt(len(runs))
+            ax.plot(grid, mean, label=f"{label} ({len(runs)})" if label else None)
+            ax.fill_between(grid, mean - half, mean + half, alpha=0.25)
+            ax.set_title(title)
+            ax.set_xlabel(AXES[axis])
+    if any(groups):
+        axes[0].legend(fontsize=7)
+    fig.suptitle(f"mean and 95 % interval over the seeds (in brackets), moving window of {window} episodes")
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=120)
     plt.close(fig)
     return out
+
+
+def outcome_table(run_dir: Path, every: int = 200) -> str:
+    """
+    Markdown table of one run's training episodes in blocks of ``every``: success, frozen and collision shares, mean
+    return and the environment steps done by the block's end.
+    """
+    run = read_monitor(Path(run_dir))
+    lines = ["| episodes | success | frozen | collision | mean return | env steps |", "|---|---|---|---|---|---|"]
+    for start in range(0, len(run["r"]), every):
+        block = slice(start, min(start + every, len(run["r"])))
+        lines.append(
+            f"| {start}-{block.stop - 1} | {run['success'][block].mean():.2f} | {run['frozen'][block].mean():.2f} | "
+            f"{run['collision'][block].mean():.2f} | {run['r'][block].mean():.0f} | {run['t_steps'][block.stop - 1]:,} |"
+        )
+    return "\n".join(lines)
+
+
+def parse_groups(specs: list[str]) -> list[Path] | dict[str, list[Path]]:
+    """``DIR`` arguments (the seeds of one method) or ``LABEL=DIR[,DIR...]`` arguments (one method each)."""
+    if not any("=" in spec for spec in specs):
+        return [Path(spec) for spec in specs]
+    if not all("=" in spec for spec in specs):
+        raise ValueError("give either run folders only or LABEL=DIR[,DIR...] only")
+    groups: dict[str, list[Path]] = {}
+    for spec in specs:
+        label, dirs = spec.split("=", 1)
+        groups.setdefault(label, []).extend(Path(d) for d in dirs.split(","))
+    return groups
 
 
 def plot_uncertainty_timeline(steps: list[dict], out: Path, dt: float) -> Path:
@@ -142,17 +183,22 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
     curves = sub.add_parser("curves", help="learning curves from monitor logs, one directory per seed")
-    curves.add_argument("runs", nargs="+", type=Path)
+    curves.add_argument("runs", nargs="+", help="run folders (seeds of one method), or LABEL=DIR[,DIR...] per method")
     curves.add_argument("--out", type=Path, default=Path("learning_curves.png"))
     curves.add_argument("--window", type=int, default=50)
     curves.add_argument("--x", choices=sorted(AXES), default="episodes", help="x-axis (default: episodes, as Fig. 4)")
+    summary = sub.add_parser("summary", help="Markdown table of one run's training outcomes per block of episodes")
+    summary.add_argument("run", type=Path)
+    summary.add_argument("--every", type=int, default=200)
     timeline = sub.add_parser("timeline", help="uncertainty timeline from a JSON list of step records")
     timeline.add_argument("steps", type=Path)
     timeline.add_argument("--out", type=Path, default=Path("timeline.png"))
     timeline.add_argument("--dt", type=float, default=0.1)
     args = parser.parse_args(argv)
     if args.command == "curves":
-        print(plot_learning_curves(args.runs, args.out, args.window, axis=args.x))
+        print(plot_learning_curves(parse_groups(args.runs), args.out, args.window, axis=args.x))
+    elif args.command == "summary":
+        print(outcome_table(args.run, args.every))
     else:
         print(plot_uncertainty_timeline(json.loads(args.steps.read_text()), args.out, args.dt))
 

@@ -160,3 +160,24 @@ def test_expert_row(tmp_path, capsys):
     assert record["algo"] == "expert" and record["table"]["straight"]["SR"][0] == 100.0
     with pytest.raises(SystemExit):
         evaluate.main(["--policy", "expert", "--filter-mode", "usdc"])
+
+
+def test_learning_curves_of_several_methods_and_the_outcome_table(tmp_path):
+    from sb3_usdc.plots import outcome_table, parse_groups, plot_learning_curves
+
+    for name in ("a", "b"):
+        run = tmp_path / name
+        run.mkdir()
+        lines = ['#{"t_start": 0, "env_id": "x"}', "r,l,t,arrived,crashed"]
+        lines += [f"{float(i)},10,{i},{i >= 5},{i < 2}" for i in range(10)]
+        (run / "0.monitor.csv").write_text("\n".join(lines) + "\n")
+    groups = parse_groups([f"A={tmp_path / 'a'},{tmp_path / 'b'}", f"B={tmp_path / 'b'}"])
+    assert list(groups) == ["A", "B"] and len(groups["A"]) == 2
+    assert parse_groups([str(tmp_path / "a")]) == [tmp_path / "a"]
+    with pytest.raises(ValueError, match="LABEL"):
+        parse_groups([str(tmp_path / "a"), f"B={tmp_path / 'b'}"])
+    assert plot_learning_curves(groups, tmp_path / "methods.png", window=3).stat().st_size > 1000
+    table = outcome_table(tmp_path / "a", every=5).splitlines()
+    # episodes 0-4: 2 collisions, 3 frozen; 5-9: all arrived; 10 steps each
+    assert table[2] == "| 0-4 | 0.00 | 0.60 | 0.40 | 2 | 50 |"
+    assert table[3] == "| 5-9 | 1.00 | 0.00 | 0.00 | 7 | 100 |"

@@ -1,4 +1,7 @@
-"""Closed loop on synthetic scenes with the exact E23 dynamics: naive u_RL collides, the filtered rollout does not."""
+"""Closed loop on synthetic scenes with the exact E23 dynamics: naive u_RL collides, the filtered rollout does not.
+
+The barriers checked here are the paper's (E24-E27), so every filter names ``constraints="paper"``; the path rows
+(the default) are tested in ``test_safety_path_rows.py``."""
 
 import numpy as np
 import pytest
@@ -45,7 +48,7 @@ def test_filtered_rollout_keeps_every_barrier_positive(name, record_property):
     env = SyntheticSceneEnv(ego_state=(0.0, 0.0, 8.0, 0.0), **kwargs)
     naive_min_h, _ = rollout(env, np.array(u_rl), None)
     assert naive_min_h < 0.0, "the naive action must collide for the test to mean anything"
-    min_h, stages = rollout(env, np.array(u_rl), SafetyFilter())
+    min_h, stages = rollout(env, np.array(u_rl), SafetyFilter(constraints="paper"))
     record_property("min_h", min_h)
     record_property("stages", stages)
     print(f"{name}: naive min h {naive_min_h:.3f}, filtered min h {min_h:.3f}, stages {stages}")
@@ -55,7 +58,7 @@ def test_filtered_rollout_keeps_every_barrier_positive(name, record_property):
 
 def test_close_start_takes_the_ladder_and_recovers():
     env = SyntheticSceneEnv(ego_state=(0.0, 0.0, 8.0, 0.0), vehicles=((15.0, 0.0, 0.0, 0.0),), dt=0.1, max_steps=60)
-    min_h, stages = rollout(env, np.array([1.0, 0.0]), SafetyFilter())
+    min_h, stages = rollout(env, np.array([1.0, 0.0]), SafetyFilter(constraints="paper"))
     assert stages.get("soft", 0) > 0 and stages.get("hard", 0) > 0 and min_h >= 0.0
 
 
@@ -68,8 +71,8 @@ def test_soft_stage_keeps_the_ego_on_the_road():
         ego_state=(0.0, 0.0, 8.0, 0.0), vehicles=((15.0, 0.0, 0.0, 0.0),), boundary_points=EDGE, dt=0.1, max_steps=40
     )
     naive_min_h, _ = rollout(env, np.array([1.0, 0.6]), None)
-    min_h, stages = rollout(env, np.array([1.0, 0.6]), SafetyFilter())
-    rl_steering_min_h, _ = rollout(env, np.array([1.0, 0.6]), SafetyFilter(soft_steering="rl"))
+    min_h, stages = rollout(env, np.array([1.0, 0.6]), SafetyFilter(constraints="paper"))
+    rl_steering_min_h, _ = rollout(env, np.array([1.0, 0.6]), SafetyFilter(constraints="paper", soft_steering="rl"))
     assert naive_min_h < 0.0 and stages.get("soft", 0) > 0
     assert min_h >= 0.0 > rl_steering_min_h
 
@@ -77,8 +80,8 @@ def test_soft_stage_keeps_the_ego_on_the_road():
 def test_cvxpy_backend_gives_the_same_rollout():
     kwargs, u_rl = SCENES["crossing traffic"]
     env = SyntheticSceneEnv(ego_state=(0.0, 0.0, 8.0, 0.0), **kwargs)
-    fast = rollout(env, np.array(u_rl), SafetyFilter(backend="fast"))
-    reference = rollout(env, np.array(u_rl), SafetyFilter(backend="cvxpy"))
+    fast = rollout(env, np.array(u_rl), SafetyFilter(constraints="paper", backend="fast"))
+    reference = rollout(env, np.array(u_rl), SafetyFilter(constraints="paper", backend="cvxpy"))
     assert fast[1] == reference[1]
     assert fast[0] == pytest.approx(reference[0], rel=1e-4)  # Clarabel at its default accuracy (~1e-6 per solve)
 
@@ -88,8 +91,8 @@ def test_constant_velocity_prediction_is_at_least_as_safe_as_static_obstacles():
     for name in ("crossing traffic", "stopped car, 10 Hz"):
         kwargs, u_rl = SCENES[name]
         env = SyntheticSceneEnv(ego_state=(0.0, 0.0, 8.0, 0.0), **kwargs)
-        moving, _ = rollout(env, np.array(u_rl), SafetyFilter(constant_velocity=True))
-        static, _ = rollout(env, np.array(u_rl), SafetyFilter(constant_velocity=False))
+        moving, _ = rollout(env, np.array(u_rl), SafetyFilter(constraints="paper", constant_velocity=True))
+        static, _ = rollout(env, np.array(u_rl), SafetyFilter(constraints="paper", constant_velocity=False))
         assert moving >= static - 1e-9
         if name == "crossing traffic":
             assert static < 0.0 <= moving
@@ -105,7 +108,8 @@ def test_half_plane_road_rows_keep_off_the_kerb_where_point_rows_do_not():
         kwargs, u_rl = SCENES[name]
         env = SyntheticSceneEnv(ego_state=(0.0, 0.0, 8.0, 0.0), **kwargs)
         for n_boundary in (4, 8):
-            assert rollout(env, np.array(u_rl), SafetyFilter(road_model="half_plane", n_boundary=n_boundary))[0] >= 0.0
+            flt = SafetyFilter(constraints="paper", road_model="half_plane", n_boundary=n_boundary)
+            assert rollout(env, np.array(u_rl), flt)[0] >= 0.0
     kwargs, u_rl = SCENES["kerb projections"]
     env = SyntheticSceneEnv(ego_state=(0.0, 0.0, 8.0, 0.0), **kwargs)
-    assert rollout(env, np.array(u_rl), SafetyFilter(road_model="point", n_boundary=4))[0] < 0.0
+    assert rollout(env, np.array(u_rl), SafetyFilter(constraints="paper", road_model="point", n_boundary=4))[0] < 0.0

@@ -349,7 +349,7 @@ def scene_ahead(distance: float, speed: float = 8.0, dt: float = 0.1) -> Scene:
 
 @pytest.mark.parametrize("backend", ["fast", "cvxpy"])
 def test_ladder_stages(backend):
-    flt = SafetyFilter(backend=backend, margin_gain=1.0)
+    flt = SafetyFilter(constraints="paper", backend=backend, margin_gain=1.0)  # E24-E27 in front of a car
     full_throttle = np.array([3.0, 0.0])
     far = flt.solve(scene_ahead(60.0), full_throttle)
     assert far.stage == "none" and np.allclose(far.action, full_throttle) and far.statuses == []
@@ -498,7 +498,7 @@ def test_backends_agree_on_fuzzed_filter_steps():
     road QP is now skipped there, and a soft optimum at an end of its range is that end exactly.
     """
     rng = np.random.default_rng(0)
-    fast, reference = SafetyFilter(), SafetyFilter(backend="cvxpy")
+    fast, reference = SafetyFilter(constraints="paper"), SafetyFilter(constraints="paper", backend="cvxpy")
     stages: dict[str, int] = {}
     for scene in random_scenes(300, seed=1):
         u_rl = np.array([rng.uniform(-5.0, 3.0), rng.uniform(-0.7, 0.7)])

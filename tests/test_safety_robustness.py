@@ -88,7 +88,7 @@ def test_safety_filter_rejects_non_finite_inputs():
 
 
 def filtered_step(env: SyntheticSceneEnv, action: list[float], backend: str = "fast") -> dict:
-    wrapper = HOCBFSafetyFilter(env, mode="direct", backend=backend)
+    wrapper = HOCBFSafetyFilter(env, mode="direct", backend=backend, constraints="paper")
     wrapper.reset(seed=0)
     return wrapper.step(np.array(action, dtype=np.float32))[4]["safety"]
 
@@ -153,12 +153,12 @@ def linearisation_scene() -> Scene:
 def test_hard_solution_is_rechecked_on_the_exact_condition_and_relinearised(backend):
     scene, u_rl = linearisation_scene(), np.array([-0.14691379, 0.32129519])
     # one linearisation: its solution breaks the exact condition by 0.012 m^2, so the stage is passed over
-    once = SafetyFilter(backend=backend, n_linearizations=1).solve(scene, u_rl)
+    once = SafetyFilter(constraints="paper", backend=backend, n_linearizations=1).solve(scene, u_rl)
     assert once.stage == "soft" and "hard:exact condition violated" in " ".join(once.statuses)
     # default: linearised again around that solution, the second solution meets the exact condition
-    result = SafetyFilter(backend=backend).solve(scene, u_rl)
+    result = SafetyFilter(constraints="paper", backend=backend).solve(scene, u_rl)
     assert result.stage == "hard" and result.linearizations == 2 and result.meets_rows
-    flt = SafetyFilter()
+    flt = SafetyFilter(constraints="paper")
     pairs = select_pairs(scene, flt.n_obstacles, flt.n_boundary)
     rows = ttcbf_rows(scene.ego_state, pairs, scene.wheelbase, scene.dt, flt.decay)
     u = np.array([result.action[0], np.tan(result.action[1])])

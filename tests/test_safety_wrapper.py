@@ -362,7 +362,7 @@ def test_critic_calls_run_on_one_torch_thread_and_restore_the_setting():
     th.set_num_threads(2)
     try:
         estimator = ThreadRecorder(FULL_THROTTLE, [0.0, 0.0], [1.0, 1.0])
-        env = HOCBFSafetyFilter(hard_env(), mode="usdc", estimator=estimator)
+        env = HOCBFSafetyFilter(hard_env(), mode="usdc", estimator=estimator, constraints="paper")
         env.reset(seed=0)
         env.step(FULL_THROTTLE)
         assert estimator.threads == [1, 1]  # u_RL, then u_CBF for the vote

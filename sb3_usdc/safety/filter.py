@@ -223,10 +223,11 @@ class SafetyFilter:
     """
     Uncertainty-embedded HOCBF safety filter (paper section III-B) on a :class:`~sb3_usdc.safety.scene.Scene`.
 
-    :param constraints: the obstacle rows: ``"paper"`` (E24-E27: the ``N`` nearest obstacle circles against the
-        three ego circles, decay ``decay``) or ``"path"`` (ours, not in the paper: braking-feasibility barriers along
-        the ego's path for the obstacles that will occupy it, :class:`~sb3_usdc.safety.path_rows.PathRows`). The
-        road rows are the paper's in both (with ``PathRows.road_decay`` in ``"path"``).
+    :param constraints: the obstacle rows: ``"path"`` (the default; ours, not in the paper: braking-feasibility
+        barriers along the ego's path for the obstacles that will occupy it, :class:`~sb3_usdc.safety.path_rows.PathRows`)
+        or ``"paper"`` (E24-E27 as printed: the ``N`` nearest obstacle circles against the three ego circles, decay
+        ``decay``; the Dir-CBF / USDC rows of the paper, literally). The road rows are the paper's in both (with
+        ``PathRows.road_decay`` in ``"path"``). Closed-loop comparison: ``docs/safety_filter.md``, "Paper rows vs path rows".
     :param n_obstacles: ``N``, obstacle circles constrained (each against the 3 ego circles; ``"paper"`` only)
     :param n_boundary: ``M``, (ego circle, boundary point) pairs constrained
     :param decay: ``lambda`` of the class-K function ``alpha(h) = lambda * h`` (E11: ``0 < lambda <= 1``)
@@ -251,7 +252,7 @@ class SafetyFilter:
 
     def __init__(
         self,
-        constraints: str = "paper",
+        constraints: str = "path",
         n_obstacles: int = 6,
         n_boundary: int = 8,
         decay: float = 0.1,
