@@ -102,6 +102,37 @@ def evaluate_model(
     return results
 
 
+def record_episode(policy: Any, env: gym.Env, seed: int, path: Path, every: int = 1, size: int = 300) -> tuple[str, list[str]]:
+    """
+    Run one deterministic episode in ``env`` (made with ``render_mode="rgb_array"``) and write it as an animated GIF.
+
+    :param policy: anything with SB3's ``predict``
+    :param env: the test environment (behind the safety filter or not)
+    :param seed: its reset seed
+    :param path: the GIF's path (folders are created)
+    :param every: keep every ``every``-th frame (the GIF plays at the policy rate divided by ``every``)
+    :param size: width and height of the frames (pixels)
+    :return: the episode's outcome and, per step, which action was executed (``info["safety"]["executed"]`` behind
+        the filter: ``rl``, ``cbf``, ...; ``rl`` without it)
+    """
+    from PIL import Image
+
+    obs, info = env.reset(seed=seed)
+    frames, executed, done = [env.render()], [], False
+    while not done:
+        action, _ = policy.predict(obs, deterministic=True)
+        obs, _, terminated, truncated, info = env.step(action)
+        done = terminated or truncated
+        executed.append(info["safety"]["executed"] if "safety" in info else "rl")
+        if len(executed) % every == 0 or done:
+            frames.append(env.render())
+    images = [Image.fromarray(frame).resize((size, size)) for frame in frames]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fps = env.unwrapped.config["policy_frequency"] / every
+    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
+    return episode_outcome(info), executed
+
+
 def load_model(path: str, algo: str) -> Any:
     """Load a zip with the named algorithm, with a one-transition replay buffer (nothing to train)."""
     if algo not in ALGORITHMS:

@@ -102,6 +102,48 @@ def aggregate_seeds(per_seed: list[dict[str, dict[str, float]]]) -> dict[str, di
     return out
 
 
+# Table I of the paper as printed (SR, FR, CR %, AER ± std, AEV ± std; 3 seeds, 200 episodes per task, 10 Hz). The
+# paper does not give the std over seeds of SR / FR / CR. Most printed rows do not add up to 100 % (SR + FR + CR from
+# 100.5 to 107.0, e.g. Dir-CBF GS 56.0 + 48.0 + 3.0): copied as printed.
+_PAPER_ROWS = {
+    "Pure-DSAC": {
+        "left": (56.5, 0.5, 43.0, -22.7, 48.2, 7.99, 0.64),
+        "straight": (62.5, 3.5, 34.0, 30.8, 52.4, 7.85, 0.74),
+        "right": (88.5, 0.5, 11.5, 190.8, 30.1, 7.98, 0.57),
+        "MEAN": (69.2, 1.5, 30.2, 66.3, 43.6, 7.94, 0.65),
+    },
+    "DSAC": {
+        "left": (82.5, 1.0, 19.5, 100.9, 47.5, 7.00, 1.33),
+        "straight": (73.0, 7.5, 23.0, 147.2, 53.4, 7.73, 0.53),
+        "right": (98.0, 0.5, 1.5, 267.8, 19.5, 8.06, 0.42),
+        "MEAN": (84.5, 3.0, 14.7, 172.0, 40.1, 7.60, 0.76),
+    },
+    "Dir-CBF": {
+        "left": (72.0, 28.0, 4.5, 6.1, 64.0, 6.34, 1.51),
+        "straight": (56.0, 48.0, 3.0, 58.8, 69.5, 6.81, 1.04),
+        "right": (92.0, 7.5, 1.0, 232.0, 37.1, 7.21, 0.87),
+        "MEAN": (73.3, 27.8, 2.8, 99.0, 56.8, 6.79, 1.14),
+    },
+    "USDC": {
+        "left": (91.0, 5.0, 6.0, 129.9, 47.1, 7.71, 0.44),
+        "straight": (88.5, 9.0, 5.0, 182.7, 47.7, 7.59, 0.37),
+        "right": (100.0, 0.0, 0.0, 309.2, 12.1, 8.01, 0.22),
+        "MEAN": (93.2, 4.7, 3.7, 207.3, 35.6, 7.77, 0.34),
+    },
+    "USDC w/o CBF": {
+        "left": (86.5, 0.5, 15.5, 117.4, 46.8, 7.91, 0.45),
+        "straight": (83.5, 3.0, 14.5, 172.4, 49.5, 7.57, 0.43),
+        "right": (98.5, 0.0, 1.5, 278.9, 17.1, 7.99, 0.29),
+        "MEAN": (89.5, 1.2, 10.5, 189.6, 37.8, 7.82, 0.39),
+    },
+}
+PAPER_TABLE_I: dict[str, dict[str, dict[str, tuple[float, float]]]] = {
+    method: {row: dict(zip(METRICS, ((v, 0.0) for v in values), strict=True)) for row, values in rows.items()}
+    for method, rows in _PAPER_ROWS.items()
+}
+"""The paper's Table I in :func:`aggregate_seeds`' layout (std over seeds 0: not printed), for :func:`format_table`."""
+
+
 def _rate(value: tuple[float, float], n_seeds: int) -> str:
     mean, std = value
     return f"{mean:.1f} ± {std:.1f}" if n_seeds > 1 else f"{mean:.1f}"

@@ -181,3 +181,18 @@ def test_learning_curves_of_several_methods_and_the_outcome_table(tmp_path):
     # episodes 0-4: 2 collisions, 3 frozen; 5-9: all arrived; 10 steps each
     assert table[2] == "| 0-4 | 0.00 | 0.60 | 0.40 | 2 | 50 |"
     assert table[3] == "| 5-9 | 1.00 | 0.00 | 0.00 | 7 | 100 |"
+
+
+def test_record_episode_writes_a_gif(tmp_path):
+    from PIL import Image
+
+    from sb3_usdc.evaluate import make_test_env, record_episode
+    from sb3_usdc.experts import LaneFollower
+
+    env = make_test_env("right", "direct", None, env_config={"duration": 2}, render_mode="rgb_array")
+    outcome, executed = record_episode(LaneFollower(env), env, seed=0, path=tmp_path / "gif" / "e.gif", every=2, size=64)
+    env.close()
+    assert outcome == "frozen" and len(executed) == 20  # 2 s at 10 Hz, not yet through the junction
+    assert set(executed) <= {"rl", "cbf", "rl-unsafe", "cbf-unsafe"}
+    with Image.open(tmp_path / "gif" / "e.gif") as gif:
+        assert gif.size == (64, 64) and gif.n_frames == 11  # the reset frame and every second step

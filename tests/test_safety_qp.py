@@ -413,13 +413,19 @@ def test_filter_steering_is_limited_by_lateral_acceleration_unless_u_rl_steers_m
 
 
 def linear_ladder(
-    flt: SafetyFilter, matrix: np.ndarray, rhs: np.ndarray, road: np.ndarray, target: np.ndarray, statuses: list | None = None
+    flt: SafetyFilter,
+    matrix: np.ndarray,
+    rhs: np.ndarray,
+    road: np.ndarray,
+    target: np.ndarray,
+    statuses: list | None = None,
+    speed: float = 8.0,
 ) -> StageOutcome:
     """The ladder on rows that are linear in u, ``g_i(u) = A_i u - b_i`` (no margin), over the box LOW, HIGH."""
     rows = TTCBFRows(h=np.ones(len(rhs)), coefficients=np.column_stack([-rhs, matrix, np.zeros((len(rhs), 2))]))
     problem = LadderProblem(
         rows=rows, linear=LinearRows.around(rows, target), road=road, low=LOW, high=HIGH, target=target, w_full=0.0,
-        w_plain=0.0,
+        w_plain=0.0, speed=speed,
     )  # fmt: skip
     log = SolveLog()
     outcome = flt._ladder(problem, log)
@@ -536,3 +542,31 @@ def test_soft_stage_stays_well_scaled_with_unreachable_rows():
     assert outcome.stage == "soft", statuses
     np.testing.assert_array_equal(outcome.u, target)  # never above the acceleration of u_RL, its steering kept
     assert outcome.max_violation == pytest.approx(1e6 - 2.0) and not outcome.meets_rows
+
+
+def test_least_violation_steering_on_hand_made_rows():
+    from sb3_usdc.safety.filter import least_violation_steering
+
+    # t >= 0.5 cannot be met in [-0.3, 0.3]: the nearest end
+    assert least_violation_steering(np.array([[0.0, 1.0]]), np.array([0.5]), np.array([0.0]), -0.3, 0.3, -0.2) == 0.3
+    # t >= 0.5 (weight 1) against -2 t >= 0 (t <= 0, weight 2): total max(0, 0.5 - t) + max(0, 2 t), least at t = 0
+    rows, rhs = np.array([[0.0, 1.0], [0.0, -2.0]]), np.array([0.5, 0.0])
+    assert least_violation_steering(rows, rhs, np.array([0.0]), -0.3, 0.3, -0.25) == 0.0
+    # a flat stretch (both rows met nowhere better): the preferred steering where it is as good
+    flat, flat_rhs = np.array([[0.0, 1.0], [0.0, -1.0]]), np.array([0.5, 0.5])  # violation 1 everywhere in [-0.5, 0.5]
+    assert least_violation_steering(flat, flat_rhs, np.array([0.0]), -0.3, 0.3, 0.1) == pytest.approx(0.1)
+    # the acceleration that helps: a row a + t >= 1 is met at a = 1 with t = 0 (nearest the preferred 0)
+    assert least_violation_steering(np.array([[1.0, 1.0]]), np.array([1.0]), np.array([-1.0, 1.0]), -0.3, 0.3, 0.0) == 0.0
+
+
+@pytest.mark.parametrize("backend", ["fast", "cvxpy"])
+def test_soft_stage_steers_to_break_the_road_rows_least_where_none_can_be_met(backend):
+    # two road rows no steering meets in the box (t >= 1.5, and t >= 1.2 - a at a <= a_RL): the steering that
+    # breaks them least is the box's end; an obstacle row ahead (a <= -6: infeasible) forces the soft stage
+    matrix, rhs = np.array([[0.0, 1.0], [1.0, 1.0], [-1.0, 0.0]]), np.array([1.5, 1.2, 6.0])
+    road, target = np.array([True, True, False]), np.array([0.0, -0.5])
+    flt = SafetyFilter(backend=backend)
+    moving = linear_ladder(flt, matrix, rhs, road, target)
+    assert moving.stage == "soft" and moving.u[1] == pytest.approx(HIGH[1])
+    creeping = linear_ladder(flt, matrix, rhs, road, target, speed=0.5)  # below LEAST_VIOLATION_SPEED: u_RL's
+    assert creeping.stage == "soft" and creeping.u[1] == pytest.approx(-0.5)

@@ -153,12 +153,29 @@ def test_mode_usdc_votes_between_rl_and_cbf(cvar_rl, percentile, executed, const
     assert report["executed"] == executed and report["intervened"] and report["stage"] == "hard"
     assert report["vote_share"] == pytest.approx(np.mean(np.array(cvar_rl) >= 2))
     assert report["p"] == percentile and report["sigma_ju"] == 4.0
-    assert report["margin"] == pytest.approx(uncertainty_margin(50.0, 0.1, 4.0))
+    assert report["margin"] == pytest.approx(uncertainty_margin(50.0, 0.1, percentile))  # W of p (the default)
     # the vote's u_RL broke the hard rows (that is why the filter intervened): "rl-unsafe"
     expected = FULL_THROTTLE if executed == "rl-unsafe" else report["cbf_action"]
     np.testing.assert_array_equal(report["executed_action"], expected)
     assert len(estimator.calls) == 2
     np.testing.assert_allclose(estimator.calls[1][0], report["cbf_action"])
+
+
+@pytest.mark.parametrize(
+    "signal, sigma_ju, percentile, expected", [("percentile", 25.0, 0.3, 0.3), ("sigma_ju", 25.0, 0.3, 25.0)]
+)
+def test_margin_grows_with_the_percentile_or_with_sigma_ju(signal, sigma_ju, percentile, expected):
+    estimator = FakeEstimator(FULL_THROTTLE, [3, 3, 3], [2, 2, 2], sigma_ju=sigma_ju, percentile=percentile)
+    env = HOCBFSafetyFilter(hard_env(), mode="usdc", estimator=estimator, margin_signal=signal, constraints="paper")
+    env.reset()
+    report = env.step(FULL_THROTTLE)[4]["safety"]
+    assert report["margin"] == pytest.approx(uncertainty_margin(50.0, 0.1, expected))
+    assert report["sigma_ju"] == sigma_ju and report["p"] == percentile
+    direct = HOCBFSafetyFilter(hard_env(), mode="direct", margin_signal=signal, constraints="paper")
+    direct.reset()
+    assert direct.step(FULL_THROTTLE)[4]["safety"]["margin"] == pytest.approx(uncertainty_margin(50.0, 0.1, 0.0))
+    with pytest.raises(ValueError, match="margin_signal"):
+        HOCBFSafetyFilter(hard_env(), margin_signal="variance")
 
 
 def test_mode_usdc_without_intervention_skips_the_vote():
@@ -328,7 +345,8 @@ def test_direct_mode_drives_straight_through_the_empty_intersection():
     """
     Regression (the env developer's report): at 14 m/s in the box, the kerb arc ahead makes the TTCBF infeasible;
     the soft stage used to answer with full lock (``cbf_action ~ [0.26, -1]``) and turn the ego into the west arm.
-    It now only brakes, keeps the policy's steering, and the ego crosses the box on its lane.
+    It now only brakes, steers at most within the lateral-acceleration limit (the steering that breaks the road rows
+    least where none meets them), and the ego crosses the box on its lane.
     """
     from sb3_usdc.envs import ENV_ID, register_envs
 
@@ -343,7 +361,7 @@ def test_direct_mode_drives_straight_through_the_empty_intersection():
         stages.add(report["stage"])
         assert not terminated
         if report["stage"] in ("soft", "emergency"):
-            assert report["cbf_action"][1] == 0.0 and report["cbf_action"][0] <= 0.6 + 1e-6
+            assert report["cbf_action"][0] <= 0.6 + 1e-6  # only brakes
         assert abs(report["cbf_action"][1]) < 0.25  # never more than the lateral-acceleration limit allows
     assert "soft" in stages  # the infeasible step of the report is still there, and handled by braking
     x, y, _, heading = env.unwrapped.scene().ego_state

@@ -58,6 +58,10 @@ STAGES = ("none", "hard", "relaxed", "soft", "emergency")
 BARRIER_FIELDS = ("offsets", "points", "velocities", "radii", "is_obstacle")
 
 
+LEAST_VIOLATION_SPEED = 1.0
+"""Speed (m/s) from which the soft stage steers to break the road rows least where no steering meets them."""
+
+
 def uncertainty_margin(gamma: float, dt: float, sigma_ju: float, form: str = "multiplicative", gain: float = 1.0) -> float:
     """
     ``W(sigma_JU)`` replacing ``Gamma * dt^3`` on the right-hand side of the TTCBF rows (E29-E30).
@@ -74,6 +78,36 @@ def uncertainty_margin(gamma: float, dt: float, sigma_ju: float, form: str = "mu
     if form == "additive":
         return base + gain * sigma
     raise ValueError(f"Unknown margin form {form!r}, expected one of {MARGIN_FORMS}")
+
+
+def least_violation_steering(
+    matrix: np.ndarray, rhs: np.ndarray, accelerations: np.ndarray, low: float, high: float, preferred: float
+) -> float:
+    """
+    The ``tan(delta_f)`` in ``[low, high]`` that minimises the total violation ``sum_i max(0, b_i - A_i u)`` of the
+    rows ``A u >= b`` over ``u = (a, tan(delta_f))`` with ``a`` one of ``accelerations``; among equal ones the
+    nearest to ``preferred``. For a fixed ``a`` the violation is convex and piecewise linear in ``tan(delta_f)``, so
+    its minimum lies at a kink ``(b_i - A_i0 a) / A_i1`` or an end of the range: exact over those candidates.
+
+    :param matrix: rows, shape (n, 2)
+    :param rhs: right-hand sides, shape (n,)
+    :param accelerations: the accelerations to try, shape (k,)
+    :param low: lower end of the steering range (``tan(delta_f)``)
+    :param high: upper end
+    :param preferred: the steering to keep among equal violations (``u_RL``'s)
+    """
+    slopes = matrix[:, 1]
+    candidates, violations = [], []
+    for a in np.atleast_1d(accelerations):
+        needed = rhs - matrix[:, 0] * a  # A_i1 t >= needed_i
+        kinks = needed[slopes != 0.0] / slopes[slopes != 0.0]
+        points = np.clip(np.concatenate([kinks, [low, high, preferred]]), low, high)
+        candidates.append(points)
+        violations.append(np.maximum(needed[:, None] - slopes[:, None] * points[None], 0.0).sum(axis=0))
+    points, violation = np.concatenate(candidates), np.concatenate(violations)
+    # equal up to rounding (rows nearly independent of the steering, e.g. at rest): the nearest to the preferred
+    least = violation <= violation.min() + 1e-9 * (1.0 + violation.min())
+    return float(points[least][np.argmin(np.abs(points[least] - preferred))])
 
 
 def critic_vote(cvar_rl: np.ndarray, cvar_cbf: np.ndarray, percentile: float) -> tuple[float, bool]:
@@ -166,6 +200,7 @@ class LadderProblem:
     :param target: the clipped ``u_RL``
     :param w_full: ``W(sigma_JU)``
     :param w_plain: ``W(0)``
+    :param speed: the ego's speed (m/s)
     """
 
     rows: TTCBFRows
@@ -176,6 +211,7 @@ class LadderProblem:
     target: np.ndarray
     w_full: float
     w_plain: float
+    speed: float
 
 
 @dataclass(frozen=True)
@@ -385,6 +421,7 @@ class SafetyFilter:
             target=target,
             w_full=w_full,
             w_plain=w_plain,
+            speed=float(scene.ego_state[2]),
         )
         log = SolveLog()
         return self._result(self._ladder(problem, log), target, log, w_full, len(road), min_h)
@@ -542,7 +579,9 @@ class SafetyFilter:
         """
         ``tan(delta_f)`` of the soft and emergency stages: ``u_RL``'s where the clipped ``u_RL`` meets the road rows
         (margin ``W(0)``), else that of the hard QP (E28) of the road rows alone over ``[a_min, a_RL] x`` the
-        steering box (u_RL's again where that QP has no accepted solution).
+        steering box, else (no steering meets them all) :func:`least_violation_steering` at ``a_min`` or ``a_RL``
+        when the ego moves at :data:`LEAST_VIOLATION_SPEED` or more (below, u_RL's: the steering cannot take a car
+        that creeps off the road within a step, and the rows' steering terms are then their linearisation's only).
 
         The first case needs no solve: the QP's optimum is ``u_RL`` itself, a corner of its box with no active
         multiplier, which an interior-point solver (Clarabel, back-end ``"cvxpy"``) returns only to about the square
@@ -560,7 +599,15 @@ class SafetyFilter:
         solution = self.backend.solve(matrix, rhs, problem.low, road_high, target)
         log.record("road", solution)
         if not self._accept(solution, matrix, rhs, problem.low, road_high):
-            return float(target[1])
+            if problem.speed < LEAST_VIOLATION_SPEED:
+                return float(target[1])
+            # no steering meets every road row: the one that breaks them least (in the rows' own units, braking or
+            # at a_RL), not u_RL's, which may be what is taking the ego off the road
+            norms = problem.linear.norms[problem.road]
+            accelerations = np.array([problem.low[0], target[0]])
+            return least_violation_steering(
+                matrix * norms[:, None], rhs * norms, accelerations, problem.low[1], problem.high[1], target[1]
+            )
         return float(solution.u[1])
 
     def _soft_objective(self, matrix: np.ndarray, rhs: np.ndarray, target: np.ndarray, points: np.ndarray) -> np.ndarray:

@@ -16,6 +16,8 @@ import torch as th
 from sb3_usdc.common.uncertainty import UncertaintyEstimate
 from sb3_usdc.safety.filter import SafetyFilter, critic_vote
 
+MARGIN_SIGNALS = ("percentile", "sigma_ju")
+"""What the margin ``W`` of mode ``"usdc"`` grows with (:class:`HOCBFSafetyFilter`)."""
 MODES = ("usdc", "direct", "off")
 
 
@@ -123,7 +125,9 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
 
     Modes:
 
-    * ``"usdc"``: the rows' margin is ``W(sigma_JU)`` with sigma_JU of ``u_RL`` (E29-E30); when the QP changes
+    * ``"usdc"``: the rows' margin is ``W`` of the uncertainty of ``u_RL`` (E29-E30): of ``p``, the percentile of its
+      sigma_JU in the running buffer (``margin_signal="percentile"``, the default: in [0, 1] whatever the reward
+      scale), or of sigma_JU itself (``"sigma_ju"``, in the critic's return units); when the QP changes
       the action, the ensemble critics vote (E31): ``u_RL`` is executed iff the share of members with
       ``CVaR(s, u_RL) >= CVaR(s, u_CBF)`` is above ``p``, the percentile of sigma_JU in its running buffer, else
       ``u_CBF``. The vote is held only when the QP met its rows (ladder stages ``hard`` / ``relaxed``); at the
@@ -148,16 +152,29 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
     :param env: environment with a 2-D ``Box(-1, 1)`` action space
     :param mode: ``"usdc"``, ``"direct"`` or ``"off"``
     :param estimator: uncertainty estimator (``evaluate(observation, actions) -> UncertaintyEstimate``)
+    :param margin_signal: what ``W`` grows with in mode ``"usdc"``: ``"percentile"`` (``p`` of sigma_JU, ours: with
+        ``margin_gain`` 1 the margin goes from ``W(0)`` to ``2 W(0)``) or ``"sigma_ju"`` (sigma_JU in return units,
+        the paper's wording; with the calibrated reward sigma_JU is 5-30, which makes ``W`` 5-30 times ``W(0)`` and the
+        hard QP infeasible at most steps: ``docs/safety_filter.md``, "Margin W")
     :param filter_kwargs: keyword arguments of :class:`~sb3_usdc.safety.filter.SafetyFilter` (``n_obstacles``,
         ``n_boundary``, ``decay``, ``gamma``, ``margin_form``, ``margin_gain``, ``constant_velocity``,
         ``road_model``, ``backend``, ``n_linearizations``, ``soft_penalty``, ``max_lateral_acceleration``, ``soft_steering``,
         ``tol``); see ``docs/safety_filter.md``
     """
 
-    def __init__(self, env: gym.Env, mode: str = "usdc", estimator: Estimator | None = None, **filter_kwargs: Any):
+    def __init__(
+        self,
+        env: gym.Env,
+        mode: str = "usdc",
+        estimator: Estimator | None = None,
+        margin_signal: str = "percentile",
+        **filter_kwargs: Any,
+    ):
         super().__init__(env)
         if mode not in MODES:
             raise ValueError(f"Unknown safety-filter mode {mode!r}, expected one of {MODES}")
+        if margin_signal not in MARGIN_SIGNALS:
+            raise ValueError(f"Unknown margin_signal {margin_signal!r}, expected one of {MARGIN_SIGNALS}")
         space = env.action_space
         if not isinstance(space, gym.spaces.Box) or space.shape != (2,):
             raise ValueError(f"HOCBFSafetyFilter needs a Box action space of shape (2,) [a_lon, delta_f], got {space}")
@@ -167,6 +184,7 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
             raise ValueError("HOCBFSafetyFilter needs env.unwrapped.scene() returning a sb3_usdc.safety.scene.Scene")
         self.mode = mode
         self.estimator = estimator
+        self.margin_signal = margin_signal
         self.safety_filter = SafetyFilter(**filter_kwargs)
         self._last_obs: Any = None
         self.last_report: SafetyReport | None = None
@@ -220,7 +238,8 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
             cvar_rl = np.asarray(estimate.cvar[0])
 
         scene = self.env.unwrapped.scene()
-        result = self.safety_filter.solve(scene, scene.to_physical(u_rl), sigma_ju)
+        uncertainty = percentile if self.margin_signal == "percentile" and cvar_rl is not None else sigma_ju
+        result = self.safety_filter.solve(scene, scene.to_physical(u_rl), uncertainty)
         u_cbf = np.clip(scene.to_normalized(result.action), -1.0, 1.0) if result.intervened else u_rl
         owner = "cbf" if result.intervened else "rl"  # without an intervention u_cbf is u_RL itself
         executed, label = u_cbf, owner if result.meets_rows else f"{owner}-unsafe"
