@@ -196,3 +196,35 @@ def test_record_episode_writes_a_gif(tmp_path):
     assert set(executed) <= {"rl", "cbf", "rl-unsafe", "cbf-unsafe"}
     with Image.open(tmp_path / "gif" / "e.gif") as gif:
         assert gif.size == (64, 64) and gif.n_frames == 11  # the reset frame and every second step
+
+
+def test_main_job_evaluates_a_model_and_prints_the_papers_row(tmp_path, capsys):
+    import gymnasium as gym
+
+    from sb3_usdc import USDC
+    from sb3_usdc.__main__ import main
+
+    model = USDC("MlpPolicy", gym.make("sb3_usdc/Intersection-v0"), policy_kwargs=dict(net_arch=[8]), n_quantiles=4)
+    model.save(tmp_path / "tiny.zip")
+    main(["--model", str(tmp_path / "tiny.zip"), "--episodes", "1", "--no-gif", "--out", str(tmp_path / "out")])
+    printed = capsys.readouterr().out
+    assert "| MEAN | paper: USDC | 93.2 | 4.7 | 3.7 | 207.3 ± 35.6 | 7.77 ± 0.34 |" in printed
+    assert "| LT | ours: USDC (tiny.zip) |" in printed
+    record = json.loads((tmp_path / "out" / "table.json").read_text())
+    assert set(record["table"]) == {"left", "straight", "right", "MEAN"}
+    with pytest.raises(SystemExit):
+        main(["--train", "--model", str(tmp_path / "tiny.zip")])
+
+
+def test_shipped_model_loads_and_fits_the_environment():
+    import gymnasium as gym
+
+    from sb3_usdc import USDC
+    from sb3_usdc.__main__ import shipped_model_path
+
+    model = USDC.load(shipped_model_path(), device="cpu", buffer_size=1)
+    env = gym.make("sb3_usdc/Intersection-v0", config={"policy_frequency": 10})
+    assert model.observation_space == env.observation_space and model.action_space == env.action_space
+    obs, _ = env.reset(seed=0)
+    action, _ = model.predict(obs, deterministic=True)
+    assert env.action_space.contains(action)
