@@ -14,6 +14,8 @@ not a trained agent (``docs/results/`` has real budgets).
 from __future__ import annotations
 
 import argparse
+import os
+import tempfile
 import time
 from importlib import resources
 from pathlib import Path
@@ -95,6 +97,8 @@ def main(argv: list[str] | None = None) -> None:
     print(format_table({name: table, "paper: USDC": PAPER_TABLE_I["USDC"]}, {name: 1, "paper: USDC": 1}))
     print(f"{len(results)} episodes in {(time.perf_counter() - start) / 60:.1f} min; every episode in {args.out}/table.csv")
     if not args.no_gif:
+        # highway-env renders through pygame / SDL, which complains on stderr without a runtime folder (headless)
+        os.environ.setdefault("XDG_RUNTIME_DIR", tempfile.gettempdir())
         for task in TASKS:
             env = make_test_env(task, args.filter_mode, model, render_mode="rgb_array")
             gif = args.out / f"episode_{task}.gif"
