@@ -40,14 +40,9 @@ def run(model: USDC, settings: dict, episodes: int, seed: int) -> tuple[dict, di
             stages[info["safety"]["stage"]] += 1
             labels[info["safety"]["executed"]] += 1
             done = terminated or truncated
-        if info.get("arrived"):
-            outcomes["arrived"] += 1
-        elif not env.unwrapped._measurements["on_road"]:
-            outcomes["off-road"] += 1
-        elif info.get("crashed"):
-            outcomes["collision"] += 1
-        else:
-            outcomes["frozen"] += 1
+        # the environment's own outcome flags, in the order of filter_closed_loop.py
+        flags = ("off-road", info["offroad"]), ("collision", info["crashed"]), ("arrived", info["arrived"])
+        outcomes[next((name for name, flag in flags if flag), "frozen")] += 1
     env.close()
     return dict(outcomes), dict(stages), dict(labels)
 
