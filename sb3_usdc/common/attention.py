@@ -204,7 +204,8 @@ class IntersectionAttentionExtractor(BaseFeaturesExtractor):
       masked), "Concat & Linear", residual with the EV slice;
     * waypoints: :class:`WaypointEncoder` (cosine positional encoding, learnable per-waypoint weights);
     * task one-hot (3) and previous control ``[a_lon, delta_f]`` (2): one FC layer each;
-    * the four ``embed_dim`` vectors are concatenated and mapped to ``features_dim`` by ``Linear -> ReLU``.
+    * the four ``embed_dim`` vectors are concatenated and mapped to ``features_dim`` by ``Linear -> ReLU``
+      (``Linear -> LayerNorm -> ReLU`` with ``layer_norm``).
 
     An SV slot is present where its presence flag (column 0) is above 0.5, so the flag must reach the network
     unnormalised (do not wrap the environment in ``VecNormalize(norm_obs=True)``).
@@ -216,6 +217,8 @@ class IntersectionAttentionExtractor(BaseFeaturesExtractor):
     :param embed_dim: size of every embedding and attention token
     :param n_heads: attention heads of both hops (must divide ``embed_dim``)
     :param features_dim: size of the output features
+    :param layer_norm: normalise the output layer before its activation (not in the paper: a critic with it fits the
+        expert's returns ~4x more closely after 3,000 supervised steps, ``docs/results/levers/README.md``)
     """
 
     def __init__(
@@ -225,6 +228,7 @@ class IntersectionAttentionExtractor(BaseFeaturesExtractor):
         embed_dim: int = 64,
         n_heads: int = 4,
         features_dim: int = 128,
+        layer_norm: bool = False,
     ) -> None:
         if not isinstance(observation_space, gym.spaces.Box) or len(observation_space.shape) != 1:
             raise ValueError(f"IntersectionAttentionExtractor needs a flat (1-D) Box space, not {observation_space}")
@@ -244,7 +248,8 @@ class IntersectionAttentionExtractor(BaseFeaturesExtractor):
         self.waypoint_encoder = WaypointEncoder(layout.n_waypoints, embed_dim)
         self.task_encoder = nn.Sequential(nn.Linear(len(TASKS), embed_dim), nn.ReLU())
         self.control_encoder = nn.Sequential(nn.Linear(len(CONTROL_FEATURES), embed_dim), nn.ReLU())
-        self.head = nn.Sequential(nn.Linear(4 * embed_dim, features_dim), nn.ReLU())
+        norm: list[nn.Module] = [nn.LayerNorm(features_dim)] if layer_norm else []
+        self.head = nn.Sequential(nn.Linear(4 * embed_dim, features_dim), *norm, nn.ReLU())
 
     def forward(self, observations: th.Tensor) -> th.Tensor:
         """

@@ -44,6 +44,30 @@ class EnsembleLinear(nn.Module):
         return f"n_members={self.n_members}, in_features={self.in_features}, out_features={self.out_features}"
 
 
+class EnsembleLayerNorm(nn.Module):
+    """
+    Layer normalisation over the last dimension of (N, B, width), with a learnt scale and shift per member (an
+    ``nn.LayerNorm`` per member, in one pass).
+
+    :param n_members: ensemble size ``N``
+    :param width: size of the normalised dimension
+    :param eps: added to the variance
+    """
+
+    def __init__(self, n_members: int, width: int, eps: float = 1e-5):
+        super().__init__()
+        self.n_members, self.width, self.eps = n_members, width, eps
+        self.weight = nn.Parameter(th.ones(n_members, 1, width))
+        self.bias = nn.Parameter(th.zeros(n_members, 1, width))
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        """:param x: shape (N, B, width) :return: the same shape"""
+        return th.addcmul(self.bias, nn.functional.layer_norm(x, (self.width,), eps=self.eps), self.weight)
+
+    def extra_repr(self) -> str:
+        return f"n_members={self.n_members}, width={self.width}, eps={self.eps}"
+
+
 def create_ensemble_mlp(
     n_members: int,
     input_dim: int,
@@ -51,6 +75,7 @@ def create_ensemble_mlp(
     net_arch: list[int],
     activation_fn: type[nn.Module] = nn.ReLU,
     trainable: bool = True,
+    layer_norm: bool = False,
 ) -> nn.Sequential:
     """
     An ensemble of ``n_members`` MLPs (SB3's ``create_mlp`` layout) mapping (N, B, input_dim) to (N, B, output_dim).
@@ -61,11 +86,18 @@ def create_ensemble_mlp(
     :param net_arch: hidden layer sizes
     :param activation_fn: activation after every hidden layer
     :param trainable: whether the weights are parameters or fixed buffers
+    :param layer_norm: put an :class:`EnsembleLayerNorm` between every hidden linear layer and its activation (the
+        critics of RLPD / DroQ); needs ``trainable``
     """
+    if layer_norm and not trainable:
+        raise ValueError("layer_norm needs trainable=True (its scale and shift are parameters)")
     layers: list[nn.Module] = []
     last = input_dim
     for width in net_arch:
-        layers += [EnsembleLinear(n_members, last, width, trainable), activation_fn()]
+        layers.append(EnsembleLinear(n_members, last, width, trainable))
+        if layer_norm:
+            layers.append(EnsembleLayerNorm(n_members, width))
+        layers.append(activation_fn())
         last = width
     layers.append(EnsembleLinear(n_members, last, output_dim, trainable))
     return nn.Sequential(*layers)

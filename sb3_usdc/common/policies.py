@@ -50,6 +50,8 @@ class QuantileEnsembleCritic(BaseModel):
     :param prior_scale: prior factor ``rho >= 0`` (0: no prior network)
     :param share_features_extractor: whether the features extractor is the actor's (then not trained by the critic)
     :param prior_net_arch: hidden layer sizes of every prior network; ``None``: the same as ``net_arch``
+    :param critic_layer_norm: layer normalisation before every hidden activation of the trainable members (not of
+        the fixed priors)
     """
 
     features_extractor: BaseFeaturesExtractor
@@ -68,6 +70,7 @@ class QuantileEnsembleCritic(BaseModel):
         prior_scale: float = 0.0,
         share_features_extractor: bool = False,
         prior_net_arch: list[int] | None = None,
+        critic_layer_norm: bool = False,
     ):
         super().__init__(
             observation_space, action_space, features_extractor=features_extractor, normalize_images=normalize_images
@@ -77,7 +80,9 @@ class QuantileEnsembleCritic(BaseModel):
         self.n_critics = n_critics
         self.n_quantiles = n_quantiles
         self.prior_scale = prior_scale
-        self.quantile_net = create_ensemble_mlp(n_critics, features_dim + action_dim, n_quantiles, net_arch, activation_fn)
+        self.quantile_net = create_ensemble_mlp(
+            n_critics, features_dim + action_dim, n_quantiles, net_arch, activation_fn, layer_norm=critic_layer_norm
+        )
         self.prior_net = None
         if prior_scale > 0:
             prior_input = flat_observation_dim(observation_space) + action_dim
@@ -173,6 +178,8 @@ class QuantileEnsemblePolicy(SACPolicy):
     :param prior_scale: prior factor ``rho >= 0`` (E16)
     :param prior_net_arch: hidden layer sizes of the fixed prior networks (the paper does not fix them); ``None``: the
         critic's ``net_arch`` (the only layout before this parameter existed, so older saved models load unchanged)
+    :param critic_layer_norm: layer normalisation before every hidden activation of the critics' trainable members
+        (not in the paper; the critics of RLPD, which learns from demonstrations mixed 50/50 into every batch)
     """
 
     critic: QuantileEnsembleCritic  # type: ignore[assignment]
@@ -199,6 +206,7 @@ class QuantileEnsemblePolicy(SACPolicy):
         prior_scale: float = 0.0,
         share_features_extractor: bool = False,
         prior_net_arch: list[int] | None = None,
+        critic_layer_norm: bool = False,
     ):
         if optimizer_kwargs is None and optimizer_class is th.optim.Adam:
             optimizer_kwargs = dict(fused=True)
@@ -206,6 +214,7 @@ class QuantileEnsemblePolicy(SACPolicy):
         self.n_quantiles = n_quantiles
         self.prior_scale = prior_scale
         self.prior_net_arch = prior_net_arch
+        self.critic_layer_norm = critic_layer_norm
         super().__init__(
             observation_space,
             action_space,
@@ -244,7 +253,11 @@ class QuantileEnsemblePolicy(SACPolicy):
     def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> QuantileEnsembleCritic:  # type: ignore[override]
         critic_kwargs = self._update_features_extractor(self.critic_kwargs, features_extractor)
         return QuantileEnsembleCritic(
-            **critic_kwargs, n_quantiles=self.n_quantiles, prior_scale=self.prior_scale, prior_net_arch=self.prior_net_arch
+            **critic_kwargs,
+            n_quantiles=self.n_quantiles,
+            prior_scale=self.prior_scale,
+            prior_net_arch=self.prior_net_arch,
+            critic_layer_norm=self.critic_layer_norm,
         ).to(self.device)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
@@ -254,6 +267,7 @@ class QuantileEnsemblePolicy(SACPolicy):
             prior_scale=self.prior_scale,
             share_features_extractor=self.share_features_extractor,
             prior_net_arch=self.prior_net_arch,
+            critic_layer_norm=self.critic_layer_norm,
         )
         return data
 
