@@ -61,6 +61,17 @@ def test_default_layout_is_inferred_and_shapes():
     assert IntersectionAttentionExtractor(box(SMALL), layout={"n_vehicles": 4, "n_waypoints": 3}).layout == SMALL
 
 
+def test_layer_norm_output_layer():
+    """``layer_norm`` normalises the output layer before its ReLU: zero-mean, unit-variance pre-activations."""
+    th.manual_seed(0)
+    net = IntersectionAttentionExtractor(box(SMALL), layout=SMALL, embed_dim=16, n_heads=4, features_dim=24, layer_norm=True)
+    assert [type(layer).__name__ for layer in net.head] == ["Linear", "LayerNorm", "ReLU"]
+    obs = flatten(random_blocks(SMALL, 6, np.random.default_rng(1)))
+    pre_activation = net.head[1](net.head[0](th.randn(6, 64)))
+    assert th.allclose(pre_activation.mean(1), th.zeros(6), atol=1e-5)
+    assert net(obs).shape == (6, 24) and (net(obs) >= 0).all()
+
+
 def test_positional_encoding_distinguishes_waypoints():
     pe = cosine_positional_encoding(10, 16)
     assert pe.shape == (10, 16)

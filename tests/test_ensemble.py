@@ -11,6 +11,7 @@ from sb3_contrib.common.utils import quantile_huber_loss
 from torch import nn
 
 from sb3_usdc.common import quantiles
+from sb3_usdc.common.ensemble import EnsembleLayerNorm, create_ensemble_mlp
 from sb3_usdc.common.policies import (
     AttentionQuantileEnsemblePolicy,
     MultiInputQuantileEnsemblePolicy,
@@ -88,6 +89,7 @@ FLAT_OBS = spaces.Box(-np.inf, np.inf, (ObservationLayout().size,), np.float32)
         (MultiInputQuantileEnsemblePolicy, DICT_OBS, dict(prior_scale=1.0), False),
         (MultiInputQuantileEnsemblePolicy, DICT_OBS, dict(prior_scale=0.0), False),
         (AttentionQuantileEnsemblePolicy, FLAT_OBS, dict(prior_scale=1.0), False),
+        (QuantileEnsemblePolicy, spaces.Box(-1, 1, (5,), np.float32), dict(prior_scale=1.0, critic_layer_norm=True), True),
     ],
 )
 def test_predict_quantiles_matches_the_module_forward(policy_class, observation_space, kwargs, direct_features):
@@ -123,3 +125,43 @@ def test_predict_quantiles_matches_the_module_forward(policy_class, observation_
             assert len(extractor_calls) == (0 if direct_features else 1)
             assert result.shape == (batch_size, 3, 8) and result.is_inference()
             assert th.allclose(result, expected, rtol=1e-5, atol=1e-6)
+
+
+def test_ensemble_layer_norm_is_one_layer_norm_per_member():
+    """Each member's slice equals ``nn.LayerNorm`` with that member's scale and shift."""
+    th.manual_seed(0)
+    norm = EnsembleLayerNorm(3, 6)
+    with th.no_grad():
+        norm.weight.normal_()
+        norm.bias.normal_()
+    x = 5 * th.randn(3, 4, 6) + 2
+    out = norm(x)
+    for member in range(3):
+        reference = nn.LayerNorm(6)
+        reference.load_state_dict({"weight": norm.weight[member, 0], "bias": norm.bias[member, 0]})
+        assert th.allclose(out[member], reference(x[member]), atol=1e-6)
+
+
+def test_critic_layer_norm_layout_and_save_load(tmp_path):
+    """``critic_layer_norm`` puts a norm before every hidden activation of the trainable members only, and survives
+    ``save`` / ``load``; the fixed priors cannot carry one."""
+    th.manual_seed(0)
+    policy = QuantileEnsemblePolicy(
+        spaces.Box(-1, 1, (5,), np.float32),
+        ACTIONS,
+        lambda _: 1e-3,
+        net_arch=[16, 8],
+        n_critics=3,
+        n_quantiles=4,
+        prior_scale=1.0,
+        critic_layer_norm=True,
+    )
+    layers = [type(layer).__name__ for layer in policy.critic.quantile_net]
+    assert layers == ["EnsembleLinear", "EnsembleLayerNorm", "ReLU"] * 2 + ["EnsembleLinear"]
+    assert not any(isinstance(layer, EnsembleLayerNorm) for layer in policy.critic.prior_net)
+    policy.save(tmp_path / "policy.pt")
+    loaded = QuantileEnsemblePolicy.load(tmp_path / "policy.pt")
+    obs, actions = th.rand(4, 5), th.rand(4, 2)
+    assert loaded.critic_layer_norm and th.equal(loaded.critic(obs, actions), policy.critic(obs, actions))
+    with pytest.raises(ValueError, match="layer_norm needs trainable"):
+        create_ensemble_mlp(2, 3, 1, [4], trainable=False, layer_norm=True)
