@@ -116,8 +116,9 @@ def test_models_saved_before_the_compact_defaults_load(tmp_path):
 
     old_layout = dict(
         net_arch=[256, 256],
-        features_extractor_kwargs=dict(embed_dim=64, n_heads=4, features_dim=128),
+        features_extractor_kwargs=dict(embed_dim=64, n_heads=4, features_dim=128, layer_norm=False),
         prior_net_arch=[256, 256],
+        critic_layer_norm=False,
     )
     env = gym.make("Pendulum-v1")
     env.observation_space = spaces.Box(-1.0, 1.0, (95,), np.float32)  # the intersection layout, never stepped
@@ -133,6 +134,7 @@ def test_models_saved_before_the_compact_defaults_load(tmp_path):
     assert np.array_equal(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
     compact = USDC("AttentionPolicy", env, n_critics=2, n_quantiles=4, buffer_size=10)
     assert compact.critic.features_extractor.features_dim == 64 and compact.critic.prior_net[0].out_features == 64
+    assert compact.policy.critic_layer_norm and isinstance(compact.critic.features_extractor.head[1], th.nn.LayerNorm)
 
 
 def test_wrong_replay_buffer_and_action_space_raise():

@@ -310,14 +310,20 @@ class AttentionQuantileEnsemblePolicy(QuantileEnsemblePolicy):
     the flat intersection observation (:class:`~sb3_usdc.common.attention.IntersectionAttentionExtractor`).
 
     The paper gives no sizes. New DSAC / USDC models get :attr:`compact_kwargs` (see :meth:`new_model_kwargs`);
-    the class defaults (``embed_dim=64``, ``n_heads=4``, ``features_dim=128``, ``net_arch=[256, 256]``) are the
-    layout of models saved before, which therefore load unchanged. The compact layout keeps the head size (16) and
-    halves everything else: a USDC gradient step (5 members x 32 quantiles, batch 256) takes about half the time.
+    the class defaults (``embed_dim=64``, ``n_heads=4``, ``features_dim=128``, ``net_arch=[256, 256]``, no layer
+    normalisation) are the layout of models saved before, which therefore load unchanged. The compact layout keeps
+    the head size (16) and halves everything else: a USDC gradient step (5 members x 32 quantiles, batch 256) takes
+    about half the time. It normalises the extractor's output layer and the critics' hidden layers (``layer_norm``,
+    ``critic_layer_norm``): without them the attention critics learn the intersection far more slowly than an MLP's
+    (``docs/results/levers/README.md``, "LayerNorm").
     """
 
-    #: embedding size, attention heads and feature size of the extractor, and the heads of actor and critics, of new models
+    #: extractor (embedding size, attention heads, feature size, layer norm), heads of actor and critics and the
+    #: critics' layer norm of new models
     compact_kwargs: ClassVar[dict[str, Any]] = dict(
-        net_arch=[128, 128], features_extractor_kwargs=dict(embed_dim=32, n_heads=2, features_dim=64)
+        net_arch=[128, 128],
+        critic_layer_norm=True,
+        features_extractor_kwargs=dict(embed_dim=32, n_heads=2, features_dim=64, layer_norm=True),
     )
 
     @classmethod
@@ -325,6 +331,7 @@ class AttentionQuantileEnsemblePolicy(QuantileEnsemblePolicy):
         """:meth:`QuantileEnsemblePolicy.new_model_kwargs`, plus :attr:`compact_kwargs` for the paper's extractor."""
         policy_kwargs = super().new_model_kwargs(policy_kwargs)
         policy_kwargs.setdefault("net_arch", list(cls.compact_kwargs["net_arch"]))
+        policy_kwargs.setdefault("critic_layer_norm", cls.compact_kwargs["critic_layer_norm"])
         if policy_kwargs.get("features_extractor_class", IntersectionAttentionExtractor) is IntersectionAttentionExtractor:
             policy_kwargs["features_extractor_kwargs"] = {
                 **cls.compact_kwargs["features_extractor_kwargs"],
