@@ -7,8 +7,8 @@ this isolates the network from the RL loop (exploration, targets, entropy).
 
 Usage::
 
-    OMP_NUM_THREADS=1 python benchmarks/critic_fit.py                 # every layout
-    OMP_NUM_THREADS=1 python benchmarks/critic_fit.py mlp attention   # some of them
+    OMP_NUM_THREADS=1 python -m benchmarks.critic_fit                 # every layout
+    OMP_NUM_THREADS=1 python -m benchmarks.critic_fit mlp attention   # some of them
 
 One layout takes 20-60 s on one core after the expert's 150 episodes are collected (~30 s).
 """
@@ -27,19 +27,24 @@ from sb3_usdc.dsac import DSAC
 from sb3_usdc.envs import ENV_ID, register_envs
 from sb3_usdc.experts import RuleBasedExpert
 
-LN_EXTRACTOR = dict(features_extractor_kwargs=dict(layer_norm=True))
-#: name -> (policy, policy_kwargs); the attention layouts are the compact ones of new models unless stated
+
+def attention(extractor_ln: bool, critic_ln: bool, **sizes) -> tuple[str, dict]:
+    """``AttentionPolicy`` with the two layer norms set explicitly (new models have both by default)."""
+    kwargs = dict(sizes, critic_layer_norm=critic_ln)
+    kwargs["features_extractor_kwargs"] = {**kwargs.get("features_extractor_kwargs", {}), "layer_norm": extractor_ln}
+    return "AttentionPolicy", kwargs
+
+
+WIDE = dict(net_arch=[256, 256], features_extractor_kwargs=dict(embed_dim=64, n_heads=4, features_dim=128))
+#: name -> (policy, policy_kwargs); the attention layouts are the compact ones of new models unless "wide"
 LAYOUTS: dict[str, tuple[str, dict]] = {
     "mlp": ("MlpPolicy", dict(net_arch=[256, 256])),
     "mlp+critic-ln": ("MlpPolicy", dict(net_arch=[256, 256], critic_layer_norm=True)),
-    "attention": ("AttentionPolicy", {}),
-    "attention (wide: 64/4/128, [256, 256])": (
-        "AttentionPolicy",
-        dict(net_arch=[256, 256], features_extractor_kwargs=dict(embed_dim=64, n_heads=4, features_dim=128)),
-    ),
-    "attention+critic-ln": ("AttentionPolicy", dict(critic_layer_norm=True)),
-    "attention+extractor-ln": ("AttentionPolicy", LN_EXTRACTOR),
-    "attention+both-ln": ("AttentionPolicy", dict(critic_layer_norm=True, **LN_EXTRACTOR)),
+    "attention": attention(False, False),
+    "attention-wide": attention(False, False, **WIDE),
+    "attention+critic-ln": attention(False, True),
+    "attention+extractor-ln": attention(True, False),
+    "attention+both-ln": attention(True, True),
 }
 
 
@@ -89,20 +94,24 @@ def fit(policy: str, policy_kwargs: dict, obs, actions, returns, steps: int, see
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("layouts", nargs="*", help=f"some of {list(LAYOUTS)} (prefixes accepted); default: all")
+    parser.add_argument("layouts", nargs="*", help=f"some of {list(LAYOUTS)}; default: all")
     parser.add_argument("--episodes", type=int, default=150, help="expert episodes (80 %% train, 20 %% test)")
     parser.add_argument("--steps", type=int, default=3000)
     args = parser.parse_args()
     th.set_num_threads(1)
     register_envs()
-    names = [n for n in LAYOUTS if not args.layouts or any(n == a or n.startswith(a + " ") for a in args.layouts)]
+    unknown = set(args.layouts) - set(LAYOUTS)
+    if unknown:
+        parser.error(f"unknown layouts {sorted(unknown)}, expected some of {list(LAYOUTS)}")
+    names = args.layouts or list(LAYOUTS)
     obs, actions, returns = expert_data(args.episodes)
     print(f"{len(obs)} expert transitions; scaled return variance {np.var(returns / 50.0):.3f}\n")
     print("| layout | step | action MSE train / test | return MSE train / test | s |")
     print("|---|---|---|---|---|")
     for name in names:
         for step, a_train, a_test, v_train, v_test, seconds in fit(*LAYOUTS[name], obs, actions, returns, args.steps):
-            print(f"| {name} | {step} | {a_train:.4f} / {a_test:.4f} | {v_train:.4f} / {v_test:.4f} | {seconds:.0f} |", flush=True)
+            row = f"| {name} | {step} | {a_train:.4f} / {a_test:.4f} | {v_train:.4f} / {v_test:.4f} | {seconds:.0f} |"
+            print(row, flush=True)
 
 
 if __name__ == "__main__":

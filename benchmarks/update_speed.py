@@ -3,9 +3,10 @@
 MlpPolicy: same net_arch [256, 256], batch 256, Pendulum-v1, replay buffer pre-filled with random transitions; USDC
 with its default prior networks ([64, 64]) and with priors as wide as the critic ([256, 256], the layout before).
 AttentionPolicy: batch 256 on random observations of the intersection layout (10 vehicle slots, about half present),
-DSAC and USDC with today's defaults (compact layout, fused Adam, priors [64, 64]), with the layout of before on
-today's code, and as before (that layout, the attention code of before kept here as ``_previous_attention_forward``,
-per-tensor Adam, priors as wide as the critic), all in the same run.
+DSAC and USDC with today's defaults (compact layout with its LayerNorms, fused Adam, priors [64, 64]), the same
+without the LayerNorms, with the layout of before on today's code, and as before (that layout, the attention code of
+before kept here as ``_previous_attention_forward``, per-tensor Adam, priors as wide as the critic), all in the same
+run.
 
 Every model is timed in interleaved rounds (median over rounds) so that load on the machine hits all alike.
 Also reports the share of the USDC update spent in the prior networks, in the quantile loss and in the actor
@@ -56,10 +57,20 @@ PREVIOUS = "USDC (5x32, priors), previous loss"
 # as the critic
 PREVIOUS_LAYOUT = dict(
     net_arch=[256, 256],
-    features_extractor_kwargs=dict(embed_dim=64, n_heads=4, features_dim=128),
+    features_extractor_kwargs=dict(embed_dim=64, n_heads=4, features_dim=128, layer_norm=False),
     prior_net_arch=None,
     optimizer_kwargs={},
+    critic_layer_norm=False,
 )
+# today's compact layout without its two layer norms (the default of new models before b90d137)
+NO_LAYER_NORM = dict(critic_layer_norm=False, features_extractor_kwargs=dict(layer_norm=False))
+#: AttentionPolicy row name suffix -> policy_kwargs (None: today's defaults)
+ATTENTION_LAYOUTS = {
+    "": None,
+    ", no LayerNorm": NO_LAYER_NORM,
+    ", layout before": PREVIOUS_LAYOUT,
+    ", as before": PREVIOUS_LAYOUT,
+}
 PREVIOUS_ATTENTION = ("USDC AttentionPolicy, as before", "DSAC AttentionPolicy, as before")
 CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
 clock = CLOCKS["wall"]
@@ -175,10 +186,10 @@ def make(name: str):
     env = LayoutEnv() if "AttentionPolicy" in name else gym.make("Pendulum-v1")
     common = dict(batch_size=BATCH, learning_starts=0, buffer_size=20_000, seed=0, device="cpu")
     if name.startswith("USDC AttentionPolicy"):
-        policy_kwargs = None if name == "USDC AttentionPolicy" else PREVIOUS_LAYOUT
+        policy_kwargs = ATTENTION_LAYOUTS[name.removeprefix("USDC AttentionPolicy")]
         return USDC("AttentionPolicy", env, n_critics=5, n_quantiles=32, policy_kwargs=policy_kwargs, **common)
     if name.startswith("DSAC AttentionPolicy"):
-        policy_kwargs = None if name == "DSAC AttentionPolicy" else PREVIOUS_LAYOUT
+        policy_kwargs = ATTENTION_LAYOUTS[name.removeprefix("DSAC AttentionPolicy")]
         return DSAC("AttentionPolicy", env, n_critics=2, n_quantiles=32, policy_kwargs=policy_kwargs, **common)
     if name == "SAC":
         return SAC("MlpPolicy", env, policy_kwargs=NET, **common)
@@ -333,9 +344,11 @@ def main() -> None:
     ]
     attention_names = [
         "USDC AttentionPolicy",
+        "USDC AttentionPolicy, no LayerNorm",
         "USDC AttentionPolicy, layout before",
         PREVIOUS_ATTENTION[0],
         "DSAC AttentionPolicy",
+        "DSAC AttentionPolicy, no LayerNorm",
         "DSAC AttentionPolicy, layout before",
         PREVIOUS_ATTENTION[1],
     ]

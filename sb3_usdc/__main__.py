@@ -1,8 +1,8 @@
 """The main job on its embedded defaults: ``python -m sb3_usdc``.
 
-Evaluates the shipped USDC model (``sb3_usdc/data/usdc_intersection.zip``: MlpPolicy [256, 256], 5 critics, trained
-without the filter for 100k steps / 2,394 episodes with 200 episodes of expert demonstrations mixed into every batch,
-ours, not the paper's; ``docs/results/levers/README.md``) on the unsignalized intersection's three tasks (policy at
+Evaluates the shipped USDC model (``sb3_usdc/data/usdc_intersection.zip``: the paper's AttentionPolicy, 5 critics,
+trained without the filter for 80k steps / 1,800 episodes with 200 episodes of expert demonstrations mixed into every
+batch, ours, not the paper's; ``docs/results/levers/README.md``) on the unsignalized intersection's three tasks (policy at
 10 Hz, the HOCBF safety filter in ``usdc`` mode), prints the paper's Table I rows for it beside the paper's own USDC
 row, writes every episode (CSV / JSON) and one GIF per task under ``--out``. Under a minute on one CPU core.
 
