@@ -62,7 +62,7 @@ def test_default_layout_is_inferred_and_shapes():
 
 
 def test_layer_norm_output_layer():
-    """``layer_norm`` normalises the output layer before its ReLU: zero-mean, unit-variance pre-activations."""
+    """``layer_norm`` normalises the output layer before its ReLU: zero-mean pre-activations, non-negative features."""
     th.manual_seed(0)
     net = IntersectionAttentionExtractor(box(SMALL), layout=SMALL, embed_dim=16, n_heads=4, features_dim=24, layer_norm=True)
     assert [type(layer).__name__ for layer in net.head] == ["Linear", "LayerNorm", "ReLU"]

@@ -217,8 +217,9 @@ class IntersectionAttentionExtractor(BaseFeaturesExtractor):
     :param embed_dim: size of every embedding and attention token
     :param n_heads: attention heads of both hops (must divide ``embed_dim``)
     :param features_dim: size of the output features
-    :param layer_norm: normalise the output layer before its activation (not in the paper: a critic with it fits the
-        expert's returns ~4x more closely after 3,000 supervised steps, ``docs/results/levers/README.md``)
+    :param layer_norm: normalise the output layer before its activation (not in the paper: with it a critic fits the
+        expert's returns 2.6x more closely after 3,000 supervised steps, 3.8x with ``critic_layer_norm`` too;
+        ``benchmarks/critic_fit.py``, ``docs/results/levers/README.md``)
     """
 
     def __init__(
