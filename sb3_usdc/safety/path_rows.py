@@ -180,13 +180,31 @@ class PathRows:
 
     def __call__(self, scene: Scene) -> TTCBFRows:
         """The path rows of ``scene``: ``h`` (m) and the coefficients of ``g`` in ``[1, a, t, a t, t^2]``."""
+        h, speeds, _ = self.barriers(scene)
+        v = scene.ego_state[2]
+        dt, braking = scene.dt, self.braking
+        a_bound = max(scene.action_low[0] ** 2, scene.action_high[0] ** 2)
+        # g = dt h_dot + dt^2/2 h_ddot + lambda h with h_dot = w - v - v a / a_b, h_ddot = -a - a^2 / a_b (E25, r = 2)
+        coefficients = np.zeros((len(h), 5))
+        coefficients[:, 0] = dt * (speeds - v) + self.decay * h - 0.5 * dt**2 * a_bound / braking
+        coefficients[:, 1] = -dt * v / braking - 0.5 * dt**2
+        return TTCBFRows(h, coefficients)
+
+    def barriers(self, scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """
+        The barriers of the rows of ``scene`` (module docstring), smallest ``h`` first.
+
+        :return: ``h`` (m), the obstacle speeds along the path ``w_j`` (m/s) and the index of each row's obstacle
+            circle in ``scene.obstacle_centers``, shapes (n,) with ``n <= n_rows``
+        """
+        empty = (np.zeros(0), np.zeros(0), np.zeros(0, dtype=int))
         x, y, v, phi = scene.ego_state
         heading = np.array([np.cos(phi), np.sin(phi)])
         path = scene.path_points
         if len(path) == 0:
             path = np.array([x, y]) + np.array([0.0, STRAIGHT_PATH_LENGTH])[:, None] * heading
         if len(scene.obstacle_centers) == 0:
-            return TTCBFRows(np.zeros(0), np.zeros((0, 5)))
+            return empty
         ego_arc, ego_offset, _ = project_on_polyline(np.array([x, y]), path)
         front = ego_arc + scene.ego_circle_offsets.max()
         back = ego_arc + scene.ego_circle_offsets.min()
@@ -200,7 +218,7 @@ class PathRows:
         occupied = (np.abs(laterals - ego_offset) < reach) & (arcs > front)
         used = occupied.any(axis=0)
         if not used.any():
-            return TTCBFRows(np.zeros(0), np.zeros((0, 5)))
+            return empty
         occupied, arcs, reach = occupied[:, used], arcs[:, used], reach[used]
         now = occupied[0]
         s_in = np.where(occupied, arcs, np.inf).min(axis=0)
@@ -237,13 +255,5 @@ class PathRows:
         speeds = np.where(crossing, 0.0, along)
         # a merger virtually behind the ego's rear axle follows the ego: no row
         keep = np.where(crossing, relevant & (to_conflict >= full_stop), now | (virtual > ego_arc))
-        h, speeds = h[keep], speeds[keep]
-        order = np.argsort(h, kind="stable")[: self.n_rows]
-        h, speeds = h[order], speeds[order]
-        dt, braking = scene.dt, self.braking
-        a_bound = max(scene.action_low[0] ** 2, scene.action_high[0] ** 2)
-        # g = dt h_dot + dt^2/2 h_ddot + lambda h with h_dot = w - v - v a / a_b, h_ddot = -a - a^2 / a_b (E25, r = 2)
-        coefficients = np.zeros((len(h), 5))
-        coefficients[:, 0] = dt * (speeds - v) + self.decay * h - 0.5 * dt**2 * a_bound / braking
-        coefficients[:, 1] = -dt * v / braking - 0.5 * dt**2
-        return TTCBFRows(h, coefficients)
+        order = np.argsort(h[keep], kind="stable")[: self.n_rows]
+        return h[keep][order], speeds[keep][order], np.flatnonzero(used)[keep][order]

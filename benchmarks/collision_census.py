@@ -1,0 +1,302 @@
+"""
+Collision census of the intersection (issue "the left turn: every remaining collision traced to its cause").
+
+Two experiments, fixed seeds (episode ``i`` of a task is reset with ``--seed + i``), policy at ``--policy-frequency``:
+
+* ``stops``: a lane follower that never yields brakes (at most 5 m/s^2) to a stop point on its route and waits
+  there; the stop points lie every ``--spacing`` m from the front at the stop line to the rear at the box exit
+  (episode ``i`` takes point ``i mod n``). A **hit** is a collision after the ego has stood still (below
+  :data:`STILL_SPEED`) for :data:`SETTLE` s with a vehicle that was farther than its own braking distance
+  (``v^2 / (2 * 5 m/s^2)``, bumper to bumper) when the ego came to rest: the traffic could have stopped.
+  Collisions on the way there, while stopping or with a vehicle too close to stop are counted apart.
+* ``census``: every collision of a driver classified by cause: ``off road``; ``ego into vehicle`` (the ego's
+  closing speed towards the other is the larger); ``vehicle into stopped ego`` (ego below 0.5 m/s) or ``vehicle into
+  moving ego``; with the filter's stage and executed label on the last step and the most severe stage in the last
+  second, and whether the colliding vehicle had a row in the filter (``in rows``) at any step of the last second.
+  Drivers: a model zip (``--model`` with ``--filter-mode off|usdc|direct``), ``expert``, ``never-yield`` and
+  ``stop-anywhere`` (the ``stops`` driver at a random stop point of the whole route, from 10 m before the stop line).
+
+Usage::
+
+    python -m benchmarks.collision_census stops --episodes 200
+    python -m benchmarks.collision_census census --driver expert --episodes 200
+    python -m benchmarks.collision_census census --driver model --model sb3_usdc/data/usdc_intersection.zip \\
+        --filter-mode usdc --episodes 200 --seed 777000 --out docs/results/census/usdc.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections import Counter
+
+import gymnasium as gym
+import numpy as np
+
+from sb3_usdc.envs.traffic import CIRCLE_RADIUS, STOP_BRAKING
+from sb3_usdc.evaluate import TASKS, load_model, make_test_env
+from sb3_usdc.experts import DRIVERS, LaneFollower
+from sb3_usdc.safety.filter import STAGES
+
+STILL_SPEED = 0.1
+"""The ego stands still below this speed (m/s)."""
+SETTLE = 0.5
+"""A collision counts as a hit once the ego has stood still this long (s)."""
+
+
+def stop_arcs(path, length: float, spacing: float, start: float | None = None) -> np.ndarray:
+    """
+    Arc lengths of the ego's centre at the stop points of its route.
+
+    :param path: the ego's route (``junction.RoutePath``)
+    :param length: the ego's length (m)
+    :param spacing: distance between stop points (m)
+    :param start: first stop arc; None: the front at the stop line
+    :return: arcs from ``start`` to the rear at the box exit
+    """
+    first = path.box_entry - length / 2 if start is None else start
+    return np.arange(first, path.box_exit + length / 2 + 1e-9, spacing)
+
+
+def circle_gap(a, b) -> float:
+    """Smallest gap between the three-circle envelopes of two vehicles (m, bumper to bumper approximately)."""
+    offsets = np.array([-1.0, 0.0, 1.0]) * a.LENGTH / 3
+    ca = a.position + offsets[:, None] * a.direction
+    cb = b.position + offsets[:, None] * b.direction
+    return float(np.min(np.linalg.norm(ca[:, None] - cb[None], axis=2)) - 2 * CIRCLE_RADIUS)
+
+
+def colliding_vehicle(base):
+    """The crashed surrounding vehicle nearest to the crashed ego (None when the ego left the road alone)."""
+    ego = base.vehicle
+    crashed = [
+        v for v in base.road.vehicles if v is not ego and v.crashed and getattr(v, "crash_time", base.time) >= base.time - 1e-6
+    ]
+    crashed = crashed or [v for v in base.road.vehicles if v is not ego and v.crashed]
+    return min(crashed, key=lambda v: circle_gap(ego, v)) if crashed else None
+
+
+def stops(episodes: int, seed: int, policy_frequency: int, spacing: float, tasks: tuple[str, ...]) -> dict:
+    """The ``stops`` experiment (module docstring): hits per task and stop point."""
+    results = {}
+    for task in tasks:
+        env = make_test_env(task, "off", None, {"policy_frequency": policy_frequency})
+        driver = LaneFollower(env)
+        counts, hits = Counter(), []
+        start = time.perf_counter()
+        for episode in range(episodes):
+            env.reset(seed=seed + episode)
+            base = env.unwrapped
+            arcs = stop_arcs(driver.path, base.vehicle.LENGTH, spacing)
+            driver.stop_at = float(arcs[episode % len(arcs)])
+            still, rest_state, done = 0.0, None, False
+            while not done:
+                _, _, terminated, truncated, info = env.step(driver.predict(np.zeros(1))[0])
+                done = terminated or truncated
+                if base.vehicle.speed < STILL_SPEED and not base.vehicle.crashed:
+                    if rest_state is None:  # the moment it came to rest: every vehicle's gap and braking distance
+                        rest_state = {
+                            id(v): (circle_gap(base.vehicle, v), v.speed**2 / (2 * STOP_BRAKING))
+                            for v in base.road.vehicles
+                            if v is not base.vehicle
+                        }
+                    still += 1.0 / policy_frequency
+                elif not base.vehicle.crashed:
+                    still, rest_state = 0.0, None
+            if not info["crashed"]:
+                counts["stood" if rest_state is not None else "never stopped"] += 1
+                continue
+            other = colliding_vehicle(base)
+            if rest_state is None:
+                counts["crashed before stopping"] += 1
+            elif still < SETTLE - 1e-9:
+                counts["hit while settling"] += 1
+            elif other is None or id(other) not in rest_state:
+                counts["hit by a vehicle spawned later"] += 1
+                hits.append({"seed": seed + episode, "stop_arc": driver.stop_at, "spawned": True})
+            else:
+                gap, braking = rest_state[id(other)]
+                if gap > braking:
+                    counts["hit"] += 1
+                    hits.append(
+                        {
+                            "seed": seed + episode,
+                            "stop_arc": round(driver.stop_at - driver.path.box_entry, 1),
+                            "still_s": round(still, 2),
+                            "gap_at_rest": round(gap, 2),
+                            "braking_distance_at_rest": round(braking, 2),
+                            "other_speed": round(float(other.speed), 2),
+                            "other_route": [list(map(str, lane)) for lane in getattr(other, "route_key", ())],
+                        }
+                    )
+                else:
+                    counts["too close to stop"] += 1
+        stood = counts["stood"] + counts["hit"] + counts["hit by a vehicle spawned later"] + counts["too close to stop"]
+        results[task] = {
+            "episodes": episodes,
+            "stop_points": len(arcs),
+            **counts,
+            "hit_rate": (counts["hit"] + counts["hit by a vehicle spawned later"]) / max(stood, 1),
+            "hits": hits,
+            "seconds": round(time.perf_counter() - start, 1),
+        }
+        print(task, json.dumps({k: v for k, v in results[task].items() if k != "hits"}), flush=True)
+    return results
+
+
+def stage_severity(stage: str) -> int:
+    """Rank of a filter stage in :data:`STAGES` (a repeated linearisation ``"hard@2"`` as its stage)."""
+    name = stage.split("@")[0]
+    return STAGES.index(name) if name in STAGES else len(STAGES)
+
+
+def row_vehicles(env) -> set[int]:
+    """``id`` of every surrounding vehicle that has a path row in the filter's scene of this step."""
+    base = env.unwrapped
+    ego, others = base.vehicle, base._measurements["others"]
+    near = [v for v in others if np.linalg.norm(v.position - ego.position) < base.config["perception_distance"]]
+    _, _, circles = env.safety_filter.path_rows.barriers(base.scene())
+    return {id(near[i // 3]) for i in circles}
+
+
+def collision_cause(base, info: dict) -> tuple[str, object]:
+    """Cause of the collision that ended an episode (module docstring) and the colliding vehicle."""
+    ego = base.vehicle
+    if info["offroad"]:
+        return "off road", None
+    other = colliding_vehicle(base)
+    if other is None:
+        return "unknown", None
+    direction = other.position - ego.position
+    direction = direction / max(np.linalg.norm(direction), 1e-9)
+    ego_closing = float(np.dot(ego.velocity, direction))
+    other_closing = float(-np.dot(other.velocity, direction))
+    if ego_closing >= other_closing:
+        return "ego into vehicle", other
+    return ("vehicle into stopped ego" if ego.speed < 0.5 else "vehicle into moving ego"), other
+
+
+class StopAnywhere(LaneFollower):
+    """The ``stops`` driver at a random stop point from 10 m before the stop line to the rear at the box exit."""
+
+    def __init__(self, env: gym.Env, seed: int = 0) -> None:
+        super().__init__(env)
+        self.rng = np.random.default_rng(seed)
+
+    def command(self) -> tuple[float, float]:
+        if self.base.time == 0 or self.stop_at is None:
+            path, length = self.path, self.base.vehicle.LENGTH
+            self.stop_at = float(self.rng.uniform(path.box_entry - 10.0 - length / 2, path.box_exit + length / 2))
+        return super().command()
+
+
+def census(
+    driver: str, model_path: str | None, algo: str, filter_mode: str, episodes: int, seed: int, tasks: tuple[str, ...]
+) -> dict:
+    """The ``census`` experiment (module docstring): outcomes and every collision by cause, per task."""
+    model = load_model(model_path, algo) if driver == "model" else None
+    results = {}
+    for task in tasks:
+        env = make_test_env(task, filter_mode, model)
+        if driver == "model":
+            policy = model
+        elif driver == "stop-anywhere":
+            policy = StopAnywhere(env, seed)
+        else:
+            policy = DRIVERS[driver](env)
+        base = env.unwrapped
+        filtered = filter_mode != "off"
+        counts, causes, collisions = Counter(), Counter(), []
+        start = time.perf_counter()
+        window = base.config["policy_frequency"]  # steps in the last second
+        for episode in range(episodes):
+            if isinstance(policy, StopAnywhere):
+                policy.stop_at = None
+            obs, info = env.reset(seed=seed + episode)
+            done, last = False, []
+            while not done:
+                action, _ = policy.predict(obs, deterministic=True)
+                rows = row_vehicles(env) if filtered else set()
+                obs, _, terminated, truncated, info = env.step(action)
+                done = terminated or truncated
+                if filtered:
+                    safety = info["safety"]
+                    last.append((safety["stage"], safety["executed"], rows))
+                    last = last[-window:]
+            outcome = "success" if info["arrived"] else ("collision" if info["crashed"] else "frozen")
+            counts[outcome] += 1
+            if outcome != "collision":
+                continue
+            cause, other = collision_cause(base, info)
+            causes[cause] += 1
+            record = {
+                "seed": seed + episode,
+                "cause": cause,
+                "time": round(float(base.time), 1),
+                "ego_speed": round(float(base.vehicle.speed), 2),
+                "other_speed": round(float(other.speed), 2) if other is not None else None,
+                "ego_arc_from_stop_line": round(
+                    float(
+                        base.junction.paths[base.vehicle.route_key].project(base.vehicle.position[None])[0][0]
+                        - base.junction.paths[base.vehicle.route_key].box_entry
+                    ),
+                    1,
+                ),
+            }
+            if filtered:
+                stages = [stage for stage, _, _ in last]
+                record.update(
+                    {
+                        "last_stage": stages[-1],
+                        "last_executed": last[-1][1],
+                        "worst_stage_last_second": max(stages, key=stage_severity),
+                        "in_rows": other is not None and any(id(other) in rows for _, _, rows in last),
+                    }
+                )
+                causes[f"{cause} | last stage {record['last_stage']}"] += 1
+            collisions.append(record)
+        results[task] = {
+            "episodes": episodes,
+            "SR": counts["success"] / episodes,
+            "FR": counts["frozen"] / episodes,
+            "CR": counts["collision"] / episodes,
+            "causes": dict(causes),
+            "collisions": collisions,
+            "seconds": round(time.perf_counter() - start, 1),
+        }
+        print(task, json.dumps({k: v for k, v in results[task].items() if k != "collisions"}), flush=True)
+        env.close()
+    return results
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("what", choices=("stops", "census"))
+    parser.add_argument("--episodes", type=int, default=200, help="episodes per task")
+    parser.add_argument("--seed", type=int, default=20_000, help="episode i is reset with seed + i")
+    parser.add_argument("--policy-frequency", type=int, default=10, help="stops: policy frequency (census: 10 Hz)")
+    parser.add_argument("--spacing", type=float, default=2.0, help="stops: distance between stop points (m)")
+    parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
+    parser.add_argument("--driver", default="model", choices=("model", "expert", "never-yield", "stop-anywhere"))
+    parser.add_argument("--model", default="sb3_usdc/data/usdc_intersection.zip")
+    parser.add_argument("--algo", default="usdc")
+    parser.add_argument("--filter-mode", default="off", choices=("off", "usdc", "direct"))
+    parser.add_argument("--out", help="write the results as JSON")
+    args = parser.parse_args(argv)
+    start = time.perf_counter()
+    tasks = tuple(args.tasks)
+    if args.what == "stops":
+        results = stops(args.episodes, args.seed, args.policy_frequency, args.spacing, tasks)
+    else:
+        results = census(args.driver, args.model, args.algo, args.filter_mode, args.episodes, args.seed, tasks)
+    results["command"] = "python -m benchmarks.collision_census " + " ".join(sys.argv[1:] if argv is None else argv)
+    results["wall_seconds"] = round(time.perf_counter() - start, 1)
+    if args.out:
+        with open(args.out, "w") as file:
+            json.dump(results, file, indent=2)
+
+
+if __name__ == "__main__":
+    main()
