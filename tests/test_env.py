@@ -239,6 +239,13 @@ def test_scene_geometry():
     # boundary points lie on the kerbs, near the ego
     assert len(scene.boundary_points) > 0
     assert np.all(np.linalg.norm(scene.boundary_points - ego.position, axis=1) < 10.0 + 5.0)
+    # predictions: a vehicle before the box along each manoeuvre its lane allows, one in or after the box along its route
+    predictions, owners = scene.predicted_trajectories()
+    assert predictions.shape == (len(scene.prediction_times), len(owners), 2)
+    np.testing.assert_array_equal(np.unique(owners), np.arange(len(scene.obstacle_centers)))
+    np.testing.assert_allclose(predictions[0], scene.obstacle_centers[owners], atol=0.1)  # tau = 0: where they are
+    counts = np.bincount(owners)
+    assert set(counts) <= {1, 2} and 2 in counts
 
 
 def test_drivable_area():

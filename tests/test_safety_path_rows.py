@@ -166,3 +166,42 @@ def test_corridor_rows_keep_the_ego_in_its_lane():
     assert offsets["paper"] > 3.0
     assert len(settings.corridor_pairs(scene())) == 6
     assert len(PathRows(corridor_half_width=None).corridor_pairs(scene())) == 0
+
+
+def test_a_slow_crossing_car_that_may_speed_up_gets_a_row():
+    # census case (left turn, seed 777016): a car crossing at 2 m/s would arrive at constant speed 4.5 s from now,
+    # after the ego has cleared; speeding up (foe_acceleration) it can arrive first, so the ego must not bet on it
+    slow = scene((crossing(4.5, speed=2.0),))
+    assert len(PathRows(foe_acceleration=1e-6)(slow).h) == 0
+    rows = PathRows()(slow)
+    assert len(rows.h) > 0
+    with pytest.raises(ValueError, match="foe_acceleration"):
+        PathRows(foe_acceleration=0.0)
+
+
+def test_a_car_that_may_turn_in_gets_a_row_from_its_turning_trajectory():
+    # census case (left turn, seed 777017): a car 30 m ahead to the right, driving parallel to the path on its own lane
+    # 8 m aside, may turn across it; the scene predicts both manoeuvres, prediction_owners names the circle of each
+    parallel = scene(((30.0, -8.0, 0.0, 8.0),))
+    times = np.arange(0.0, 6.01, 0.5)
+    straight_on = parallel.obstacle_centers[None] + times[:, None, None] * parallel.obstacle_velocities[None]
+    turning = parallel.obstacle_centers[None] + times[:, None, None] * np.array([0.0, 3.0])  # across the path at 2-3.4 s
+    fields = {name: getattr(parallel, name) for name in parallel.__dataclass_fields__}
+    only_straight = Scene(**{**fields, "prediction_times": times, "obstacle_predictions": straight_on})
+    assert len(PathRows()(only_straight).h) == 0
+    both = Scene(
+        **{
+            **fields,
+            "prediction_times": times,
+            "obstacle_predictions": np.concatenate([straight_on, turning], axis=1),
+            "prediction_owners": np.tile(np.arange(3), 2),
+        }
+    )
+    np.testing.assert_array_equal(both.predicted_trajectories()[1], [0, 1, 2, 0, 1, 2])
+    h, _, owners = PathRows().barriers(both)
+    assert len(h) > 0 and set(owners) <= {0, 1, 2}
+    assert len(set(owners)) == len(owners)  # one row per circle, whichever trajectory gave it
+    with pytest.raises(ValueError, match="prediction_owners"):
+        Scene(**{**fields, "prediction_times": times, "obstacle_predictions": straight_on, "prediction_owners": [0, 0, 0]})
+    with pytest.raises(ValueError, match="prediction_owners"):
+        Scene(**{**fields, "prediction_owners": np.arange(3)})

@@ -748,8 +748,10 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
         ``perception_distance``, with the velocity over ground of each circle centre. Boundary points: for every kerb
         element (8 straight kerbs, 4 corner arcs) its closest point to each ego circle centre, kept when within
         ``boundary_radius``. Path: the centre line of the ego's route (``junction.RoutePath``) and the arc length of its
-        box entry (stop line), for the filter's path rows. Predictions at :data:`PREDICTION_TIMES`: a vehicle inside the
-        box (its lane tells its route) at its speed along that route, every other at constant velocity.
+        box entry (stop line), for the filter's path rows. Predictions at :data:`PREDICTION_TIMES`, at each vehicle's
+        current speed along the routes its lane allows (perception, not the vehicle's own route): before the box one
+        trajectory per manoeuvre of its lane (straight on and a turn), in the box and after it the one route its lane
+        is on (``prediction_owners`` names the circle of each trajectory).
         """
         ego = self.vehicle
         path = self.junction.paths[ego.route_key]
@@ -761,14 +763,19 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
         ]
         centres, velocities = m["other_circles"][near], m["other_velocities"][near]
         times = np.asarray(PREDICTION_TIMES)
-        predictions = centres[None] + times[:, None, None, None] * velocities[None]  # (T, n, 3, 2)
+        trajectories, owners = [], []
         for k, i in enumerate(near):
             vehicle = m["others"][i]
-            routes = self.junction.possible_routes(vehicle.lane_index)
-            if len(routes) == 1 and vehicle.lane_index == routes[0][1]:  # in the box: along its route
-                route = self.junction.paths[routes[0]]
+            # every manoeuvre its lane allows before the box (straight on or turning), the one its lane tells after
+            routes = self.junction.incoming.get(vehicle.lane_index) or self.junction.possible_routes(vehicle.lane_index)[:1]
+            for key in routes:
+                route = self.junction.paths[key]
                 arc = route.project(vehicle.position[None])[0][0] + vehicle.speed * times
-                predictions[:, k] = route.point_at((arc[:, None] + CIRCLE_OFFSETS[None]).ravel()).reshape(-1, 3, 2)
+                trajectories.append(route.point_at((arc[:, None] + CIRCLE_OFFSETS[None]).ravel()).reshape(-1, 3, 2))
+            if not routes:  # off every route: constant velocity
+                trajectories.append(centres[k][None] + times[:, None, None] * velocities[k][None])
+            owners.extend([3 * k + np.arange(3)] * max(len(routes), 1))
+        predictions = np.concatenate(trajectories, axis=1) if trajectories else np.zeros((len(times), 0, 2))
         return Scene(
             ego_state=np.array([*ego.rear_axle, ego.speed, ego.heading]),
             wheelbase=ego.WHEELBASE,
@@ -784,5 +791,6 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
             path_points=path.points,
             path_box_entry=path.box_entry,
             prediction_times=times,
-            obstacle_predictions=predictions.reshape(len(times), -1, 2),
+            obstacle_predictions=predictions,
+            prediction_owners=np.concatenate(owners) if owners else np.zeros(0, dtype=int),
         )

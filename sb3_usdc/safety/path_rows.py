@@ -7,8 +7,9 @@ freezes"). The path rows instead ask only what the ego controls: that it can sti
 whatever will occupy its own path when it gets there (an ACC / backup-set barrier, e.g. Ames et al. 2014).
 
 For every obstacle circle ``j`` (centre ``c_j``, velocity ``w_j``, radius ``r_j``), its predicted positions (the
-scene's ``obstacle_predictions``, else at constant velocity ``c_j + w_j tau`` at ``tau = 0, time_step, ..., horizon``)
-are projected on the ego's path (``Scene.path_points``;
+scene's ``obstacle_predictions``, else at constant velocity ``c_j + w_j tau`` at ``tau = 0, time_step, ..., horizon``;
+a scene may predict several trajectories of one circle, one per manoeuvre, ``Scene.prediction_owners``: each gets
+the tests below and the circle keeps the row of smallest ``h``) are projected on the ego's path (``Scene.path_points``;
 the straight line along the heading without one). The circle *occupies* the path where its centre is within
 ``R_j = r_ego + r_j`` of the path shifted sideways by the ego's own offset from it (an ego that has drifted into the
 next lane meets the traffic there), ahead of the ego's front circle. Circles that never occupy the path get no row
@@ -19,8 +20,10 @@ next lane meets the traffic there), ahead of the ego's front circle. Circles tha
   count its speed along the path ``w_j = max(0, w_j . t)`` as braking at ``a_b`` as well:
   ``h = s_j - s_f - R_j - buffer - (v^2 - w_j^2) / (2 a_b)``.
 * **on the path later** (crossing traffic): a conflict between ``tau_in`` and ``tau_out`` over ``[s_in, s_out]``.
-  No row where the ego clears ``s_out + R_j`` ``pass_gap`` before ``tau_in`` (accelerating at
-  ``crossing_acceleration`` up to ``crossing_speed``, or at its current speed if faster), or where even its
+  No row where the ego (accelerating at ``crossing_acceleration`` up to ``crossing_speed``, or at its current speed
+  if faster) clears ``s_out + R_j`` ``pass_gap`` before the obstacle's earliest arrival (the distance it covers by
+  ``tau_in`` at constant speed, covered accelerating at ``foe_acceleration`` up to ``foe_top_speed``: a slow car
+  may speed up), or where even its
   earliest arrival at ``s_in - R_j`` (full throttle up to 15 m/s) comes ``clear_gap`` after ``tau_out``: the
   timing does not depend on whether the ego is braking now, so the rows do not come and go as it slows down.
   Otherwise stop before the box (``Scene.path_box_entry``: ``s_box - s_f - r_ego - buffer``) where the conflict lies
@@ -28,10 +31,11 @@ next lane meets the traffic there), ahead of the ego's front circle. Circles tha
   (``s_in`` instead of ``s_j``, ``w_j = 0``). Where it cannot stop before either even at ``-a_min`` without the
   buffer, it is committed and the row is dropped: keep moving.
 * **merging ahead later** (it enters the path moving along it, ``w_j . t > merge_cosine |w_j|``, e.g. a car going
-  straight into the exit lane the ego turns into): a virtual leader at ``s_in - w_j tau_in`` (where it would be now
-  had it been on the path), speed ``w_j . t``, the leader row above; none where that is behind the ego's rear axle
-  (the merger follows the ego). No stop before the box for it: the ego slots in behind it.
-* The rows of the ``n_rows`` smallest ``h`` are kept.
+  straight into the exit lane the ego turns into; ``w_j`` is the trajectory's velocity where it enters the path):
+  a virtual leader at ``s_in - w_j tau_in`` (where it would be now had it been on the path), speed ``w_j . t``, the
+  leader row above; none where that is behind the ego's rear axle (the merger follows the ego). No stop before the
+  box for it: the ego slots in behind it.
+* One row per circle (its smallest ``h``); the rows of the ``n_rows`` smallest ``h`` are kept.
 
 Along the path ``s_dot = v`` and ``s_j`` moves at ``w_j``, so ``h_dot = w_j - v - v a / a_b`` and ``h_ddot = -a -
 a^2 / a_b``; the TTCBF condition (E25, r = 2) ``g = dt h_dot + dt^2 / 2 h_ddot + decay h >= W`` uses the bound
@@ -55,19 +59,19 @@ TOP_SPEED = 15.0
 """Top speed of the ego in the earliest-arrival time (m/s; the environment clips its speed there)."""
 
 
-def travel_time(distance: np.ndarray, speed: float, acceleration: float, top_speed: float) -> np.ndarray:
+def travel_time(distance: np.ndarray, speed: float | np.ndarray, acceleration: float, top_speed: float) -> np.ndarray:
     """
     Time to cover ``distance`` from ``speed`` accelerating at ``acceleration`` up to ``max(top_speed, speed)``.
 
     :param distance: distances (m); negative ones take no time
-    :param speed: current speed (m/s)
+    :param speed: current speed (m/s), a scalar or one per distance
     :param acceleration: acceleration until the top speed (m/s^2, > 0)
     :param top_speed: top speed (m/s)
     :return: the times (s), shape of ``distance``
     """
     distance = np.maximum(distance, 0.0)
-    speed = max(speed, 0.0)
-    top = max(top_speed, speed, 1e-6)
+    speed = np.maximum(speed, 0.0)
+    top = np.maximum(np.maximum(top_speed, speed), 1e-6)
     ramp = (top**2 - speed**2) / (2.0 * acceleration)
     accelerating = (np.sqrt(speed**2 + 2.0 * acceleration * np.minimum(distance, ramp)) - speed) / acceleration
     return accelerating + np.maximum(distance - ramp, 0.0) / top
@@ -119,6 +123,10 @@ class PathRows:
         merges ahead of the ego rather than crossing its path
     :param crossing_acceleration: acceleration of the ego's own crossing in the pass-first test (m/s^2)
     :param crossing_speed: top speed of that crossing (m/s)
+    :param foe_acceleration: acceleration of an obstacle's earliest arrival in the pass-first test (m/s^2): a slow car
+        may speed up (the traffic's IDM accelerates at up to 6 m/s^2 from rest)
+    :param foe_top_speed: top speed of that arrival (m/s; the surrounding vehicles' largest target speed), or the
+        obstacle's own speed if faster
     :param n_rows: most rows kept, those with the smallest ``h``
     :param corridor_half_width: largest offset of an ego circle centre from the route's centre line (m) kept by the
         lane-corridor rows (:meth:`corridor_pairs`); None: no corridor rows
@@ -137,6 +145,8 @@ class PathRows:
     merge_cosine: float = 0.5
     crossing_acceleration: float = 2.5
     crossing_speed: float = 10.0
+    foe_acceleration: float = 3.0
+    foe_top_speed: float = 10.0
     n_rows: int = 6
     corridor_half_width: float | None = 1.5
     road_decay: float = 0.5
@@ -144,7 +154,9 @@ class PathRows:
     def __post_init__(self) -> None:
         if not (0.0 < self.decay <= 1.0 and 0.0 < self.road_decay <= 1.0):
             raise ValueError(f"PathRows.decay and road_decay must be in (0, 1], got {self.decay}, {self.road_decay}")
-        for name in ("braking", "horizon", "time_step", "crossing_acceleration", "crossing_speed"):
+        positive = ("braking", "horizon", "time_step", "crossing_acceleration", "crossing_speed")
+        positive += ("foe_acceleration", "foe_top_speed")
+        for name in positive:
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"PathRows.{name} must be > 0, got {getattr(self, name)}")
         if self.corridor_half_width is not None and not self.corridor_half_width > 0.0:
@@ -209,35 +221,46 @@ class PathRows:
         front = ego_arc + scene.ego_circle_offsets.max()
         back = ego_arc + scene.ego_circle_offsets.min()
         if len(scene.prediction_times):
-            taus, predicted = scene.prediction_times, scene.obstacle_predictions
+            taus = scene.prediction_times
+            predicted, owners = scene.predicted_trajectories()
         else:
             taus = np.arange(0.0, self.horizon + 0.5 * self.time_step, self.time_step)
             predicted = scene.obstacle_centers[None] + taus[:, None, None] * scene.obstacle_velocities[None]
-        arcs, laterals, tangents = project_on_polyline(predicted, path)  # (T, J)
-        reach = scene.ego_radius + scene.obstacle_radii  # R_j
+            owners = np.arange(len(scene.obstacle_centers))
+        arcs, laterals, tangents = project_on_polyline(predicted, path)  # (T, M): one column per predicted trajectory
+        reach = scene.ego_radius + scene.obstacle_radii[owners]  # R_j
         occupied = (np.abs(laterals - ego_offset) < reach) & (arcs > front)
         used = occupied.any(axis=0)
         if not used.any():
             return empty
-        occupied, arcs, reach = occupied[:, used], arcs[:, used], reach[used]
+        columns = np.flatnonzero(used)
+        occupied, arcs, reach, owners = occupied[:, used], arcs[:, used], reach[used], owners[used]
         now = occupied[0]
         s_in = np.where(occupied, arcs, np.inf).min(axis=0)
         s_out = np.where(occupied, arcs, -np.inf).max(axis=0)
         entry = np.argmax(occupied, axis=0)
         tau_in = taus[entry]
         tau_out = np.where(occupied[-1], np.inf, taus[len(taus) - 1 - np.argmax(occupied[::-1], axis=0)])
+        velocities = scene.obstacle_velocities[owners]
+        speeds_now = np.linalg.norm(velocities, axis=1)
+        # the earliest arrival of an obstacle that speeds up (foe_acceleration up to foe_top_speed) where it would
+        # reach s_in at constant speed: the pass-first test must not bet on a slow car staying slow
+        tau_in_early = travel_time(speeds_now * tau_in, speeds_now, self.foe_acceleration, self.foe_top_speed)
         arrival = travel_time(s_in - reach - front, v, scene.action_high[0], TOP_SPEED)
         cleared = travel_time(s_out + reach - back, v, self.crossing_acceleration, self.crossing_speed)
-        relevant = (cleared + self.pass_gap > tau_in) & (arrival < tau_out + self.clear_gap)
-        velocities = scene.obstacle_velocities[used]
-        along_now = np.einsum("ji,ji->j", velocities, tangents[0, used])
-        along_in = np.einsum("ji,ji->j", velocities, tangents[entry, np.flatnonzero(used)])
+        relevant = (cleared + self.pass_gap > tau_in_early) & (arrival < tau_out + self.clear_gap)
+        along_now = np.einsum("ji,ji->j", velocities, tangents[0, columns])
+        # velocity of the trajectory where it enters the path (a turning car's differs from its velocity now)
+        entering = velocities
+        if len(taus) > 1:
+            entering = np.gradient(predicted[:, columns], taus, axis=0)[entry, np.arange(len(columns))]
+        along_in = np.einsum("ji,ji->j", entering, tangents[entry, columns])
         stopping, full_stop = v * v / (2.0 * self.braking), v * v / (2.0 * -scene.action_low[0])
         # on the path now: stop behind the circle where it is, crediting its own braking from w_j along the path
         along = np.where(now, np.maximum(along_now, 0.0), 0.0)
         target = arcs[0]
         # merging ahead (enters the path later, moving along it): a virtual leader at s_in - w tau_in
-        merging = ~now & (along_in > self.merge_cosine * np.linalg.norm(velocities, axis=1))
+        merging = ~now & (along_in > self.merge_cosine * np.linalg.norm(entering, axis=1))
         virtual = s_in - along_in * tau_in
         along = np.where(merging, along_in, along)
         target = np.where(merging, virtual, target)
@@ -254,6 +277,8 @@ class PathRows:
         h = np.where(crossing, h_conflict, h_leader)
         speeds = np.where(crossing, 0.0, along)
         # a merger virtually behind the ego's rear axle follows the ego: no row
-        keep = np.where(crossing, relevant & (to_conflict >= full_stop), now | (virtual > ego_arc))
-        order = np.argsort(h[keep], kind="stable")[: self.n_rows]
-        return h[keep][order], speeds[keep][order], np.flatnonzero(used)[keep][order]
+        keep = np.flatnonzero(np.where(crossing, relevant & (to_conflict >= full_stop), now | (virtual > ego_arc)))
+        keep = keep[np.argsort(h[keep], kind="stable")]
+        keep = np.sort(keep[np.unique(owners[keep], return_index=True)[1]])  # one row per circle: its smallest h
+        order = keep[np.argsort(h[keep], kind="stable")][: self.n_rows]
+        return h[order], speeds[order], owners[order]

@@ -22,7 +22,9 @@ Conventions (SI units, world frame, angles in radians):
   length along it (from its first point) of the junction box entry (the stop line); the path rows of the filter
   (``constraints="path"``) measure distances along it. Without a path they use the straight line along the heading.
 * ``obstacle_predictions`` (optional) are predicted obstacle circle centres at ``prediction_times`` (s from now,
-  the first 0), e.g. along the lane a vehicle is on; the path rows predict at constant velocity without them.
+  the first 0), e.g. along the lane a vehicle is on; the path rows predict at constant velocity without them. One
+  trajectory per obstacle circle, or several (one per manoeuvre a vehicle may make: straight on or turning), with
+  ``prediction_owners`` naming the circle of each.
 """
 
 from __future__ import annotations
@@ -52,7 +54,10 @@ class Scene:
     :param path_points: the ego route's centre line, shape (P, 2) with P = 0 (none) or P >= 2
     :param path_box_entry: arc length of the box entry along ``path_points`` (m), None: no box
     :param prediction_times: times of ``obstacle_predictions`` (s, increasing from 0), shape (T,) (T = 0: none)
-    :param obstacle_predictions: predicted centres of every obstacle circle, shape (T, K, 2)
+    :param obstacle_predictions: predicted centre trajectories of the obstacle circles, shape (T, M, 2): one per circle
+        (M = K) without ``prediction_owners``
+    :param prediction_owners: the obstacle circle (index into ``obstacle_centers``) of each predicted trajectory, shape
+        (M,) (empty: trajectory ``k`` is circle ``k``'s)
     :raises ValueError: for arrays of the wrong shape or with non-finite entries, obstacle arrays of different
         lengths, a non-positive (or non-finite) wheelbase, radius or ``dt``, ``action_low >= action_high`` or steering
         bounds outside ``(-pi/2, pi/2)``
@@ -73,6 +78,7 @@ class Scene:
     path_box_entry: float | None = None
     prediction_times: np.ndarray = field(default_factory=lambda: np.zeros(0))
     obstacle_predictions: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 2)))
+    prediction_owners: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
 
     def __post_init__(self) -> None:
         def as_array(name: str, shape: tuple[int | None, ...]) -> None:
@@ -96,13 +102,28 @@ class Scene:
             raise ValueError("Scene.path_points must hold no point or at least 2")
         as_array("prediction_times", (None,))
         as_array("obstacle_predictions", (len(self.prediction_times), None, 2))
+        owners = np.asarray(self.prediction_owners)
+        if owners.ndim != 1 or (len(owners) and not np.issubdtype(owners.dtype, np.integer)):
+            raise ValueError(f"Scene.prediction_owners must be a 1-D array of obstacle indices, got {owners!r}")
+        object.__setattr__(self, "prediction_owners", owners.astype(np.int64))
         if len(self.prediction_times) and (
-            len(self.obstacle_predictions[0]) != len(self.obstacle_centers)
+            len(self.obstacle_predictions[0]) != (len(owners) if len(owners) else len(self.obstacle_centers))
             or self.prediction_times[0] != 0.0
             or np.any(np.diff(self.prediction_times) <= 0.0)
         ):
             raise ValueError(
-                "Scene.obstacle_predictions must predict every obstacle circle at prediction_times increasing from 0"
+                "Scene.obstacle_predictions must predict every obstacle circle (or one trajectory per entry of "
+                "prediction_owners) at prediction_times increasing from 0"
+            )
+        if len(owners) and (
+            not len(self.prediction_times)
+            or owners.min() < 0
+            or owners.max() >= len(self.obstacle_centers)
+            or len(np.unique(owners)) != len(self.obstacle_centers)
+        ):
+            raise ValueError(
+                "Scene.prediction_owners must come with obstacle_predictions and name every obstacle circle "
+                f"(indices 0 to {len(self.obstacle_centers) - 1}), got {owners}"
             )
         if self.path_box_entry is not None and not math.isfinite(self.path_box_entry):
             raise ValueError(f"Scene.path_box_entry must be finite or None, got {self.path_box_entry}")
@@ -125,6 +146,16 @@ class Scene:
             raise ValueError(
                 f"Scene steering bounds must lie inside (-pi/2, pi/2), got {self.action_low[1]} and {self.action_high[1]}"
             )
+
+    def predicted_trajectories(self) -> tuple[np.ndarray, np.ndarray]:
+        """
+        The predicted obstacle trajectories and the circle of each (``prediction_owners``, or one per circle).
+
+        :return: predictions, shape (T, M, 2), and owners, shape (M,); T = 0 without predictions
+        """
+        if len(self.prediction_owners):
+            return self.obstacle_predictions, self.prediction_owners
+        return self.obstacle_predictions, np.arange(self.obstacle_predictions.shape[1])
 
     def ego_circle_centers(self) -> np.ndarray:
         """Centres of the three ego circles (m), shape (3, 2)."""
