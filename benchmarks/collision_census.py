@@ -208,7 +208,7 @@ def census(
             policy = DRIVERS[driver](env)
         base = env.unwrapped
         filtered = filter_mode != "off"
-        counts, causes, collisions = Counter(), Counter(), []
+        counts, causes, collisions, frozen = Counter(), Counter(), [], []
         start = time.perf_counter()
         window = base.config["policy_frequency"]  # steps in the last second
         for episode in range(episodes):
@@ -227,6 +227,8 @@ def census(
                     last = last[-window:]
             outcome = "success" if info["arrived"] else ("collision" if info["crashed"] else "frozen")
             counts[outcome] += 1
+            if outcome == "frozen":
+                frozen.append(seed + episode)
             if outcome != "collision":
                 continue
             cause, other = collision_cause(base, info)
@@ -264,9 +266,11 @@ def census(
             "CR": counts["collision"] / episodes,
             "causes": dict(causes),
             "collisions": collisions,
+            "frozen_seeds": frozen,
             "seconds": round(time.perf_counter() - start, 1),
         }
-        print(task, json.dumps({k: v for k, v in results[task].items() if k != "collisions"}), flush=True)
+        summary = {k: v for k, v in results[task].items() if k not in ("collisions", "frozen_seeds")}
+        print(task, json.dumps(summary), flush=True)
         env.close()
     return results
 

@@ -168,13 +168,13 @@ def test_corridor_rows_keep_the_ego_in_its_lane():
     assert len(PathRows(corridor_half_width=None).corridor_pairs(scene())) == 0
 
 
-def test_a_slow_crossing_car_that_may_speed_up_gets_a_row():
+def test_a_slow_crossing_car_that_may_speed_up_gets_a_row_with_foe_acceleration():
     # census case (left turn, seed 777016): a car crossing at 2 m/s would arrive at constant speed 4.5 s from now,
-    # after the ego has cleared; speeding up (foe_acceleration) it can arrive first, so the ego must not bet on it
+    # after the ego has cleared; speeding up (foe_acceleration, off by default) it can arrive first
     slow = scene((crossing(4.5, speed=2.0),))
-    assert len(PathRows(foe_acceleration=1e-6)(slow).h) == 0
-    rows = PathRows()(slow)
-    assert len(rows.h) > 0
+    assert len(PathRows()(slow).h) == 0
+    assert len(PathRows(foe_acceleration=3.0)(slow).h) > 0
+    assert len(PathRows(foe_acceleration=3.0, foe_top_speed=2.0)(slow).h) == 0  # it cannot speed up: no earlier
     with pytest.raises(ValueError, match="foe_acceleration"):
         PathRows(foe_acceleration=0.0)
 

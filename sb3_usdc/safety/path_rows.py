@@ -21,9 +21,9 @@ next lane meets the traffic there), ahead of the ego's front circle. Circles tha
   ``h = s_j - s_f - R_j - buffer - (v^2 - w_j^2) / (2 a_b)``.
 * **on the path later** (crossing traffic): a conflict between ``tau_in`` and ``tau_out`` over ``[s_in, s_out]``.
   No row where the ego (accelerating at ``crossing_acceleration`` up to ``crossing_speed``, or at its current speed
-  if faster) clears ``s_out + R_j`` ``pass_gap`` before the obstacle's earliest arrival (the distance it covers by
-  ``tau_in`` at constant speed, covered accelerating at ``foe_acceleration`` up to ``foe_top_speed``: a slow car
-  may speed up), or where even its
+  if faster) clears ``s_out + R_j`` ``pass_gap`` before ``tau_in`` (optionally the obstacle's earliest arrival: the
+  distance it covers by ``tau_in`` at constant speed, covered accelerating at ``foe_acceleration`` up to
+  ``foe_top_speed``), or where even its
   earliest arrival at ``s_in - R_j`` (full throttle up to 15 m/s) comes ``clear_gap`` after ``tau_out``: the
   timing does not depend on whether the ego is braking now, so the rows do not come and go as it slows down.
   Otherwise stop before the box (``Scene.path_box_entry``: ``s_box - s_f - r_ego - buffer``) where the conflict lies
@@ -123,10 +123,11 @@ class PathRows:
         merges ahead of the ego rather than crossing its path
     :param crossing_acceleration: acceleration of the ego's own crossing in the pass-first test (m/s^2)
     :param crossing_speed: top speed of that crossing (m/s)
-    :param foe_acceleration: acceleration of an obstacle's earliest arrival in the pass-first test (m/s^2): a slow car
-        may speed up (the traffic's IDM accelerates at up to 6 m/s^2 from rest)
-    :param foe_top_speed: top speed of that arrival (m/s; the surrounding vehicles' largest target speed), or the
-        obstacle's own speed if faster
+    :param foe_acceleration: None: the pass-first test takes the predicted ``tau_in``; else the acceleration of an
+        obstacle's earliest arrival there (m/s^2), a bet against a slow car speeding up. Measured on the left turn
+        (shipped model, ``usdc`` mode, 200 episodes): 3.0 lowers no collision rate and freezes 5 points more
+        episodes, behind cars waiting at their stop lines (``docs/safety_filter.md``, collision census)
+    :param foe_top_speed: top speed of that arrival (m/s), or the obstacle's own speed if faster
     :param n_rows: most rows kept, those with the smallest ``h``
     :param corridor_half_width: largest offset of an ego circle centre from the route's centre line (m) kept by the
         lane-corridor rows (:meth:`corridor_pairs`); None: no corridor rows
@@ -145,7 +146,7 @@ class PathRows:
     merge_cosine: float = 0.5
     crossing_acceleration: float = 2.5
     crossing_speed: float = 10.0
-    foe_acceleration: float = 3.0
+    foe_acceleration: float | None = None
     foe_top_speed: float = 10.0
     n_rows: int = 6
     corridor_half_width: float | None = 1.5
@@ -155,7 +156,7 @@ class PathRows:
         if not (0.0 < self.decay <= 1.0 and 0.0 < self.road_decay <= 1.0):
             raise ValueError(f"PathRows.decay and road_decay must be in (0, 1], got {self.decay}, {self.road_decay}")
         positive = ("braking", "horizon", "time_step", "crossing_acceleration", "crossing_speed")
-        positive += ("foe_acceleration", "foe_top_speed")
+        positive += ("foe_top_speed",) + (() if self.foe_acceleration is None else ("foe_acceleration",))
         for name in positive:
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"PathRows.{name} must be > 0, got {getattr(self, name)}")
@@ -243,9 +244,9 @@ class PathRows:
         tau_out = np.where(occupied[-1], np.inf, taus[len(taus) - 1 - np.argmax(occupied[::-1], axis=0)])
         velocities = scene.obstacle_velocities[owners]
         speeds_now = np.linalg.norm(velocities, axis=1)
-        # the earliest arrival of an obstacle that speeds up (foe_acceleration up to foe_top_speed) where it would
-        # reach s_in at constant speed: the pass-first test must not bet on a slow car staying slow
-        tau_in_early = travel_time(speeds_now * tau_in, speeds_now, self.foe_acceleration, self.foe_top_speed)
+        tau_in_early = tau_in
+        if self.foe_acceleration is not None:  # the earliest arrival of an obstacle that speeds up where it would be
+            tau_in_early = travel_time(speeds_now * tau_in, speeds_now, self.foe_acceleration, self.foe_top_speed)
         arrival = travel_time(s_in - reach - front, v, scene.action_high[0], TOP_SPEED)
         cleared = travel_time(s_out + reach - back, v, self.crossing_acceleration, self.crossing_speed)
         relevant = (cleared + self.pass_gap > tau_in_early) & (arrival < tau_out + self.clear_gap)
