@@ -50,6 +50,21 @@ def aleatoric_uncertainty(quantiles: ArrayT) -> ArrayT:
     return quantiles.var(dim=-1, unbiased=False).sqrt().mean(dim=-1)
 
 
+def all_finite(observation: Any) -> bool:
+    """
+    Whether every entry of an observation (an array, or a dict or tuple of them) is finite: no NaN, no inf.
+
+    Integer and boolean entries are always finite. The critics map a non-finite observation to non-finite quantiles,
+    so sigma_JU (E22) and the percentile of E31 would be meaningless (NaN is at or below no buffer value: ``p = 0``).
+    """
+    if isinstance(observation, dict):
+        return all(all_finite(value) for value in observation.values())
+    if isinstance(observation, tuple):
+        return all(all_finite(value) for value in observation)
+    array = np.asarray(observation)
+    return not np.issubdtype(array.dtype, np.inexact) or bool(np.isfinite(array).all())
+
+
 def critic_actions(policy: USDCPolicy, actions: np.ndarray) -> np.ndarray:
     """
     Env-space actions as the critic takes them: float32, scaled to [-1, 1] by the policy.
@@ -242,9 +257,23 @@ class UncertaintyEstimator:
         :param observations: a batch of observations (as a VecEnv returns them)
         :param actions: env-space actions, shape (K, action_dim)
         :return: shape (K, n_critics, n_quantiles)
+        :raises ValueError: for actions not shaped (K, action_dim), a batch of observations that is not K long, or a
+            NaN / inf in either (the critics would answer NaN, and sigma_JU with them)
         """
+        actions = np.asarray(actions)
+        shape = self.policy.action_space.shape
+        if actions.ndim != 1 + len(shape) or actions.shape[1:] != shape:
+            raise ValueError(f"actions must have shape (K, *{shape}), one action per observation, got {actions.shape}")
+        if not all_finite(actions):
+            raise ValueError(f"actions must be finite (no NaN or inf), got {actions}")
+        if not all_finite(observations):
+            raise ValueError("observations must be finite (no NaN or inf): the critics would give NaN quantiles")
+        obs_tensor = self._obs_tensor(observations)
+        batch = {len(value) for value in (obs_tensor.values() if isinstance(obs_tensor, dict) else [obs_tensor])}
+        if batch != {len(actions)}:
+            raise ValueError(f"{len(actions)} actions need a batch of {len(actions)} observations, got {sorted(batch)}")
         scaled = th.as_tensor(critic_actions(self.policy, actions), device=self.device, dtype=th.float32)
-        return self.policy.critic.predict_quantiles(self._obs_tensor(observations), scaled)
+        return self.policy.critic.predict_quantiles(obs_tensor, scaled)
 
     def evaluate_batch(self, observations: Any, actions: np.ndarray) -> UncertaintyEstimate:
         """Uncertainty of K (observation, action) pairs given as a batch of K observations and K actions."""

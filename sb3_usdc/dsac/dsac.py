@@ -3,6 +3,8 @@ base class of USDC."""
 
 from __future__ import annotations
 
+import io
+import pathlib
 import warnings
 from typing import Any, ClassVar, TypeVar
 
@@ -20,6 +22,7 @@ from sb3_usdc.common.policies import QuantileEnsemblePolicy
 from sb3_usdc.common.quantiles import masked_quantile_huber_loss
 from sb3_usdc.common.utils import check_integer, check_range
 from sb3_usdc.dsac.policies import AttentionPolicy, CnnPolicy, MlpPolicy, MultiInputPolicy
+from sb3_usdc.safety.callbacks import check_filter_estimators
 
 SelfDSAC = TypeVar("SelfDSAC", bound="DSAC")
 
@@ -281,6 +284,22 @@ class DSAC(SAC):
         if ent_coef_losses:
             self.logger.record("train/ent_coef_loss", np.mean(ent_coef_losses))
 
+    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
+        """
+        As SB3's; a model whose critics train on bootstrapped subsets (USDC) refuses a buffer without the bootstrap
+        masks (E18), e.g. one saved by SAC or DSAC, and keeps its own.
+
+        :raises ValueError: for such a buffer
+        """
+        own = self.replay_buffer
+        super().load_replay_buffer(path, truncate_last_traj)
+        if self.bootstrapped and getattr(self.replay_buffer, "masks", None) is None:
+            loaded, self.replay_buffer = type(self.replay_buffer).__name__, own
+            raise ValueError(
+                f"{type(self).__name__} needs a replay buffer with bootstrap masks (BootstrapReplayBuffer, "
+                f"NStepBootstrapReplayBuffer or DictBootstrapReplayBuffer), got a {loaded} (saved by SAC or DSAC?)"
+            )
+
     def learn(  # type: ignore[override]
         self: SelfDSAC,
         total_timesteps: int,
@@ -290,6 +309,8 @@ class DSAC(SAC):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfDSAC:
+        # a filter in mode "usdc" without an estimator would fail in its SubprocVecEnv worker, out of sight
+        check_filter_estimators(self, self.env, callback)
         return super().learn(
             total_timesteps=total_timesteps,
             callback=callback,

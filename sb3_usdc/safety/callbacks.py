@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, TypeVar
 
 import gymnasium as gym
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalCallback, EventCallback
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 
 from sb3_usdc.safety.wrapper import HOCBFSafetyFilter, set_process_default_estimator
+
+CallbackT = TypeVar("CallbackT", bound=BaseCallback)
 
 
 def find_safety_filter(env: gym.Env) -> HOCBFSafetyFilter | None:
@@ -37,21 +39,74 @@ def _holds_safety_filter(env: gym.Env | VecEnv) -> bool:
     return find_safety_filter(env) is not None
 
 
-def evaluation_envs(callback: BaseCallback | None) -> list[gym.Env | VecEnv]:
+def find_callbacks(callback: BaseCallback | list | None, kind: type[CallbackT]) -> list[CallbackT]:
     """
-    The evaluation environments of every ``EvalCallback`` in ``callback`` (looked for through ``CallbackList`` and
-    the child callbacks of ``EventCallback``), e.g. the one rl-zoo3's ``train`` adds.
+    Every callback of class ``kind`` in ``callback`` (as ``learn()`` takes it: a callback, a list of them or None),
+    looked for through lists, ``CallbackList`` and the child callbacks of ``EventCallback``.
     """
-    envs, stack = [], [callback]
+    found, stack = [], [callback]
     while stack:
         current = stack.pop()
+        if isinstance(current, list):
+            stack.extend(current)
         if isinstance(current, CallbackList):
             stack.extend(current.callbacks)
         if isinstance(current, EventCallback):
             stack.append(current.callback)
-        if isinstance(current, EvalCallback):
-            envs.append(current.eval_env)
-    return envs
+        if isinstance(current, kind):
+            found.append(current)
+    return found
+
+
+def evaluation_envs(callback: BaseCallback | list | None) -> list[gym.Env | VecEnv]:
+    """
+    The evaluation environments of every ``EvalCallback`` in ``callback`` (:func:`find_callbacks`), e.g. the one
+    rl-zoo3's ``train`` adds.
+    """
+    return [found.eval_env for found in find_callbacks(callback, EvalCallback)]
+
+
+def filters_without_estimator(env: gym.Env | VecEnv) -> int:
+    """
+    Number of :class:`HOCBFSafetyFilter` in ``env`` that would raise ``RuntimeError`` at their first step: mode
+    ``"usdc"`` with no estimator of their own and no process default in the process that steps them
+    (:meth:`HOCBFSafetyFilter.needs_estimator`, asked in ``SubprocVecEnv`` workers through ``env_method``).
+    """
+    if isinstance(env, VecEnv):
+        indices = [i for i, wrapped in enumerate(env.env_is_wrapped(HOCBFSafetyFilter)) if wrapped]
+        return sum(env.env_method("needs_estimator", indices=indices)) if indices else 0
+    wrapper = find_safety_filter(env)
+    return int(wrapper is not None and wrapper.needs_estimator())
+
+
+def check_filter_estimators(model: Any, env: gym.Env | VecEnv | None, callback: BaseCallback | list | None) -> None:
+    """
+    Check in the main process, before ``learn()`` collects anything, that every filter of the training env and of the
+    evaluation envs of ``callback`` in mode ``"usdc"`` will have an estimator: one of its own (:func:`attach_model`),
+    a process default, or a :class:`SafetyFilterCallback` in ``callback``. In a ``SubprocVecEnv`` the filter's own
+    ``RuntimeError`` would surface only in the worker's stderr, the main process seeing SB3's bare ``EOFError``.
+
+    :param model: the model about to learn
+    :param env: its training environment
+    :param callback: the callback(s) passed to ``learn()``
+    :raises RuntimeError: naming the fix, where a filter would have no estimator
+    """
+    envs = [env, *evaluation_envs(callback)] if env is not None else evaluation_envs(callback)
+    missing = sum(filters_without_estimator(e) for e in envs)
+    if missing == 0:
+        return
+    if not callable(getattr(model, "uncertainty_estimator", None)):
+        raise RuntimeError(
+            f"{missing} HOCBFSafetyFilter(mode='usdc') in the training or evaluation env need the uncertainty of a "
+            f"USDC model's ensemble critics, which {type(model).__name__} does not have: train with USDC, or use "
+            "mode='direct' (the Dir-CBF baseline)"
+        )
+    if not find_callbacks(callback, SafetyFilterCallback):
+        raise RuntimeError(
+            f"{missing} HOCBFSafetyFilter(mode='usdc') in the training or evaluation env have no uncertainty "
+            "estimator: pass callback=SafetyFilterCallback() to learn() (or call "
+            "sb3_usdc.safety.attach_model(env, model) before it)"
+        )
 
 
 def attach_model(env: gym.Env | VecEnv, model: Any, copy: bool | None = None) -> int:

@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from sb3_usdc.common.utils import check_integer
 from sb3_usdc.safety.constraints import (
     ROAD_MODELS,
     BarrierPairs,
@@ -315,8 +316,10 @@ class SafetyFilter:
             raise ValueError(f"Unknown soft_steering {soft_steering!r}, expected one of {SOFT_STEERINGS}")
         if margin_form not in MARGIN_FORMS:
             raise ValueError(f"Unknown margin form {margin_form!r}, expected one of {MARGIN_FORMS}")
-        if n_obstacles < 0 or n_boundary < 0 or n_obstacles + n_boundary == 0:
-            raise ValueError(f"n_obstacles and n_boundary must be >= 0 and not both 0, got {n_obstacles}, {n_boundary}")
+        check_integer("n_obstacles", n_obstacles, 0)
+        check_integer("n_boundary", n_boundary, 0)
+        if n_obstacles + n_boundary == 0:
+            raise ValueError("n_obstacles and n_boundary must not both be 0")
         if not 0.0 < decay <= 1.0:
             raise ValueError(f"decay (lambda) must be in (0, 1], got {decay}")
         if max_lateral_acceleration is not None and not max_lateral_acceleration > 0.0:
@@ -324,8 +327,9 @@ class SafetyFilter:
         for name, value in (("gamma", gamma), ("margin_gain", margin_gain), ("soft_penalty", soft_penalty), ("tol", tol)):
             if value < 0 or not np.isfinite(value):
                 raise ValueError(f"{name} must be finite and >= 0, got {value}")
-        if n_linearizations < 1:
-            raise ValueError(f"n_linearizations must be >= 1, got {n_linearizations}")
+        check_integer("n_linearizations", n_linearizations, 1)
+        if path_rows is not None and not isinstance(path_rows, PathRows):
+            raise TypeError(f"path_rows must be a PathRows or None, got {type(path_rows).__name__}")
         self.constraints = constraints
         self.path_rows = PathRows() if path_rows is None else path_rows
         self.n_obstacles = n_obstacles
@@ -520,11 +524,19 @@ class SafetyFilter:
         for k in range(1, self.n_linearizations + 1):
             label = stage if k == 1 else f"{stage}@{k}"
             rhs = linear.bound(margin)
-            solution = self.backend.solve(linear.matrix, rhs, problem.low, problem.high, problem.target)
-            log.record(label, solution)
-            if not self._accept(solution, linear.matrix, rhs, problem.low, problem.high):
-                return None
-            outcome = self._outcome(problem, np.clip(solution.u, problem.low, problem.high), stage, margin, linear, k)
+            if row_violation(linear.matrix, rhs, problem.target) <= FEASIBILITY_TOL:
+                # u_RL meets the rows: it is the QP's optimum, decided here for both back-ends (an interior-point
+                # solver returns such an unconstrained optimum only to its tolerance, and the filter would count an
+                # intervention, hold a vote and label a safe u_RL "rl-unsafe")
+                u = problem.target
+                log.statuses.append(f"{label}:u_RL feasible")
+            else:
+                solution = self.backend.solve(linear.matrix, rhs, problem.low, problem.high, problem.target)
+                log.record(label, solution)
+                if not self._accept(solution, linear.matrix, rhs, problem.low, problem.high):
+                    return None
+                u = np.clip(solution.u, problem.low, problem.high)
+            outcome = self._outcome(problem, u, stage, margin, linear, k)
             if outcome.meets_rows:
                 return outcome
             log.statuses.append(f"{label}:exact condition violated ({outcome.ttcbf_residual:.3g})")

@@ -27,16 +27,22 @@ Conventions (SI units, world frame, angles in radians):
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
+
+MAX_MAGNITUDE = 1e9
+"""Largest magnitude of any entry of a :class:`Scene` (SI units): the rows multiply up to four such numbers, which
+stays far from float64's overflow (1e308); a million kilometres, velocities and times alike are far below it."""
 
 
 @dataclass(frozen=True)
 class Scene:
     """
     One control step's geometry for the safety filter (see the module docstring for conventions).
+
+    Immutable: the arrays are read-only copies of the arguments, so a validated scene cannot be changed afterwards
+    (writing into one raises numpy's ``ValueError: assignment destination is read-only``).
 
     :param ego_state: ``[x, y, v, phi]`` of the E23 reference point, shape (4,)
     :param wheelbase: wheelbase ``L`` (m)
@@ -53,9 +59,9 @@ class Scene:
     :param path_box_entry: arc length of the box entry along ``path_points`` (m), None: no box
     :param prediction_times: times of ``obstacle_predictions`` (s, increasing from 0), shape (T,) (T = 0: none)
     :param obstacle_predictions: predicted centres of every obstacle circle, shape (T, K, 2)
-    :raises ValueError: for arrays of the wrong shape or with non-finite entries, obstacle arrays of different
-        lengths, a non-positive (or non-finite) wheelbase, radius or ``dt``, ``action_low >= action_high`` or steering
-        bounds outside ``(-pi/2, pi/2)``
+    :raises ValueError: for arrays of the wrong shape or with non-finite entries (or entries beyond
+        :data:`MAX_MAGNITUDE`), obstacle arrays of different lengths, a non-positive (or non-finite) wheelbase, radius or
+        ``dt``, ``action_low >= action_high`` or steering bounds outside ``(-pi/2, pi/2)``
     """
 
     ego_state: np.ndarray
@@ -76,11 +82,13 @@ class Scene:
 
     def __post_init__(self) -> None:
         def as_array(name: str, shape: tuple[int | None, ...]) -> None:
-            value = np.asarray(getattr(self, name), dtype=np.float64)
+            # a read-only copy: a validated record cannot be changed afterwards (nor through the caller's array)
+            value = np.array(getattr(self, name), dtype=np.float64)
             if value.ndim != len(shape) or any(s is not None and s != v for s, v in zip(shape, value.shape, strict=True)):
                 raise ValueError(f"Scene.{name} must have shape {shape} (None = any), got {value.shape}")
-            if not math.isfinite(value.sum()):  # NaN or inf anywhere (or a sum beyond 1e308); ~1 us, np.isfinite ~2
-                raise ValueError(f"Scene.{name} must be finite, got {value}")
+            if value.size and not (-MAX_MAGNITUDE <= value.min() and value.max() <= MAX_MAGNITUDE):  # NaN fails too
+                raise ValueError(f"Scene.{name} must be finite, every entry within +-{MAX_MAGNITUDE:g}, got {value}")
+            value.flags.writeable = False
             object.__setattr__(self, name, value)
 
         as_array("ego_state", (4,))
@@ -104,17 +112,17 @@ class Scene:
             raise ValueError(
                 "Scene.obstacle_predictions must predict every obstacle circle at prediction_times increasing from 0"
             )
-        if self.path_box_entry is not None and not math.isfinite(self.path_box_entry):
-            raise ValueError(f"Scene.path_box_entry must be finite or None, got {self.path_box_entry}")
+        if self.path_box_entry is not None and not abs(self.path_box_entry) <= MAX_MAGNITUDE:
+            raise ValueError(f"Scene.path_box_entry must be None or within +-{MAX_MAGNITUDE:g}, got {self.path_box_entry}")
         n_obstacles = len(self.obstacle_centers)
         if len(self.obstacle_radii) != n_obstacles or len(self.obstacle_velocities) != n_obstacles:
             raise ValueError(
                 "Scene.obstacle_centers, obstacle_radii and obstacle_velocities must have the same length, "
                 f"got {n_obstacles}, {len(self.obstacle_radii)}, {len(self.obstacle_velocities)}"
             )
-        if not all(math.isfinite(value) and value > 0 for value in (self.wheelbase, self.ego_radius, self.dt)):
+        if not all(0 < value <= MAX_MAGNITUDE for value in (self.wheelbase, self.ego_radius, self.dt)):  # NaN fails
             raise ValueError(
-                "Scene.wheelbase, ego_radius and dt must be finite and positive, "
+                f"Scene.wheelbase, ego_radius and dt must be finite and positive (at most {MAX_MAGNITUDE:g}), "
                 f"got {self.wheelbase}, {self.ego_radius}, {self.dt}"
             )
         if n_obstacles and self.obstacle_radii.min() <= 0:

@@ -13,7 +13,7 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 
-from sb3_usdc.common.uncertainty import UncertaintyEstimate
+from sb3_usdc.common.uncertainty import UncertaintyEstimate, all_finite
 from sb3_usdc.safety.filter import SafetyFilter, critic_vote
 
 MARGIN_SIGNALS = ("percentile", "sigma_ju")
@@ -194,6 +194,10 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
         """Attach (or, with None, detach) the uncertainty estimator used in mode ``"usdc"``."""
         self.estimator = estimator
 
+    def needs_estimator(self) -> bool:
+        """Whether stepping would raise for want of an estimator: mode ``"usdc"``, none of its own, no process default."""
+        return self.mode == "usdc" and self.estimator is None and _PROCESS_DEFAULT["estimator"] is None
+
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         obs, info = self.env.reset(**kwargs)
         self._last_obs = obs
@@ -210,14 +214,31 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
         """
         The executed normalised action for ``u_RL = action`` (also fills :attr:`last_report`).
 
-        :raises ValueError: for a non-finite action (in every mode)
+        :raises ValueError: for an action that is not two numbers or not finite, or a non-finite observation (in
+            every mode), and in mode ``"usdc"`` where the critics' uncertainty of ``u_RL`` is not finite
+        :raises RuntimeError: before the first ``reset()``
         """
         start = time.perf_counter()
-        raw = np.asarray(action, dtype=np.float64).reshape(2)
+        raw = np.asarray(action, dtype=np.float64)
+        if raw.size != 2:
+            raise ValueError(
+                f"HOCBFSafetyFilter needs an action of shape (2,), [a_lon, delta_f] normalised to [-1, 1], got shape "
+                f"{raw.shape}"
+            )
+        raw = raw.reshape(2)
         if not np.all(np.isfinite(raw)):
             raise ValueError(
                 f"HOCBFSafetyFilter got a non-finite action {raw}: the policy's output is NaN or inf (diverged "
                 "training?); the filter needs a finite u_RL"
+            )
+        if self._last_obs is None:
+            raise RuntimeError("HOCBFSafetyFilter stepped before reset(): call env.reset() first")
+        if not all_finite(self._last_obs):
+            # a sensor fault must not loosen the filter: the critics would give a NaN sigma_JU, whose percentile p is
+            # 0 (at or below no buffer value) and whose margin W is then the smallest, W(0)
+            raise ValueError(
+                "HOCBFSafetyFilter got a non-finite observation (NaN or inf: a sensor fault?): u_RL was computed "
+                "from it, and its uncertainty (the margin W of mode 'usdc') cannot be; fix the observation"
             )
         u_rl = np.clip(raw, -1.0, 1.0)
         nan = float("nan")
@@ -236,6 +257,12 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
                 estimate = estimator.evaluate(self._last_obs, u_rl[None].astype(np.float32))
             sigma_ju, percentile = float(estimate.sigma_ju[0]), float(estimate.ju_percentile[0])
             cvar_rl = np.asarray(estimate.cvar[0])
+            if not (np.isfinite(sigma_ju) and np.isfinite(percentile) and np.all(np.isfinite(cvar_rl))):
+                raise ValueError(
+                    f"HOCBFSafetyFilter(mode='usdc'): the critics' uncertainty of u_RL is not finite (sigma_JU "
+                    f"{sigma_ju}, p {percentile}, CVaR {cvar_rl}): diverged critics? The margin W and the vote "
+                    "(E31) need finite values"
+                )
 
         scene = self.env.unwrapped.scene()
         uncertainty = percentile if self.margin_signal == "percentile" and cvar_rl is not None else sigma_ju

@@ -22,6 +22,7 @@ from sb3_usdc.common.uncertainty import (
     UncertaintyEstimator,
     UncertaintyTracker,
     aleatoric_uncertainty,
+    all_finite,
     epistemic_uncertainty,
 )
 from sb3_usdc.common.utils import check_integer, check_range
@@ -143,7 +144,7 @@ class USDC(DSAC):
         n_critics, n_quantiles, prior_scale = (policy_kwargs[key] for key in ("n_critics", "n_quantiles", "prior_scale"))
         check_integer("n_critics", n_critics, 1)
         check_range("cvar_beta", cvar_beta, 0.0, 1.0, low_open=True)
-        check_range("prior_scale", prior_scale, 0.0, np.inf)
+        check_range("prior_scale", prior_scale, 0.0, np.inf, high_open=True)
         check_range("bootstrap_prob", bootstrap_prob, 0.0, 1.0, low_open=True)
         check_integer("uncertainty_buffer_size", uncertainty_buffer_size, 1)
         if target_mode not in TARGET_MODES:
@@ -253,12 +254,19 @@ class USDC(DSAC):
 
         :param observation: one observation or a batch, as :meth:`predict` takes them
         :param actions: env-space actions, one per observation; ``None`` uses ``predict(observation, deterministic=True)``
+        :raises ValueError: for a NaN or inf in ``observation`` or ``actions``, actions whose last dimensions are not
+            the action space's, or a number of actions other than the number of observations
         """
+        if not all_finite(observation):
+            raise ValueError("USDC.predict_uncertainty needs a finite observation (no NaN or inf)")
         if actions is None:
             actions, _ = self.predict(observation, deterministic=True)
         self.policy.set_training_mode(False)
-        actions = np.asarray(actions, dtype=np.float32).reshape(-1, *self.action_space.shape)
-        return self.uncertainty_estimator().evaluate_batch(observation, actions)
+        actions = np.asarray(actions, dtype=np.float32)
+        shape = self.action_space.shape
+        if actions.ndim not in (len(shape), len(shape) + 1) or actions.shape[actions.ndim - len(shape) :] != shape:
+            raise ValueError(f"actions must have shape {shape} or (K, *{shape}) for K observations, got {actions.shape}")
+        return self.uncertainty_estimator().evaluate_batch(observation, actions.reshape(-1, *shape))
 
     def _store_transition(
         self,

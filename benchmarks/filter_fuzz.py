@@ -1,0 +1,180 @@
+"""
+Fuzz of the safety filter: do the two QP back-ends agree, and how often does the soft stage pass a raw u_RL through?
+
+Problems (scene, u_RL, sigma) come from two sources:
+
+* **real scenes**: rollouts of the intersection (no filter, default traffic, random tasks) with scripted drivers
+  (``random``: uniform actions; ``follower``: ``LaneFollower(speed=10)``, never yields; ``expert``:
+  ``RuleBasedExpert``), at 5 and 10 Hz; every step gives two problems, the driver's own action and a uniform random
+  one (a policy that knows nothing);
+* **synthetic scenes**: :func:`~sb3_usdc.safety.synthetic.random_scenes` with uniform random actions.
+
+Each problem is solved by ``SafetyFilter.solve`` with both back-ends (``"fast"``, ``"cvxpy"``), for both row sets
+(``"paper"``, ``"path"``) and two margins: ``direct`` (``sigma = 0``, the Dir-CBF margin ``W(0)``) and ``usdc``
+(``W`` of a percentile ``p`` drawn uniformly in [0, 1], the wrapper's default ``margin_signal``, with ``margin_gain``
+1 and 20: the larger gain sends more problems to the ``relaxed`` stage). Agreement means the same ladder stage, the
+same ``intervened`` and the same ``meets_rows``: then the wrapper's executed label (``rl`` / ``cbf`` / ``-unsafe``)
+and whether a vote (E31) is held are the same, whatever the critics say. Also reported: the largest difference of
+the returned actions where the stages agree, and the share of real problems where the soft stage returns ``u_RL`` as
+it is although it breaks a row (``soft``, not intervened, not meeting the rows) per back-end, with the classes of
+the rows it breaks.
+
+Usage (one core, ~5-8 minutes)::
+
+    OMP_NUM_THREADS=1 python -m benchmarks.filter_fuzz --real 6000 --synthetic 2000 --out benchmarks/results/filter_fuzz.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from sb3_usdc.envs import ENV_ID, register_envs
+from sb3_usdc.experts import LaneFollower, RuleBasedExpert
+from sb3_usdc.safety.filter import SafetyFilter
+from sb3_usdc.safety.scene import Scene
+from sb3_usdc.safety.synthetic import random_scenes
+
+DRIVERS = ("random", "follower", "expert")
+FREQUENCIES = (5, 10)
+CONFIGS = (("direct", 1.0), ("usdc", 1.0), ("usdc", 20.0))
+"""(margin, margin_gain): ``direct`` solves with sigma 0, ``usdc`` with a uniform percentile."""
+ROW_SETS = ("paper", "path")
+BACKENDS = ("fast", "cvxpy")
+
+
+def real_problems(n_steps: int, seed: int = 0) -> list[tuple[Scene, np.ndarray]]:
+    """
+    ``2 * n_steps`` problems from rollouts of the intersection: each step's scene with the driver's action and with a
+    uniform random one (physical units). Drivers and policy frequencies take turns by episode.
+    """
+    register_envs()
+    rng = np.random.default_rng(seed)
+    problems: list[tuple[Scene, np.ndarray]] = []
+    episode = 0
+    while len(problems) < 2 * n_steps:
+        name, frequency = DRIVERS[episode % len(DRIVERS)], FREQUENCIES[(episode // len(DRIVERS)) % len(FREQUENCIES)]
+        env = gym.make(ENV_ID, config={"policy_frequency": frequency})
+        obs, _ = env.reset(seed=seed * 100_000 + episode)
+        driver = {"follower": lambda: LaneFollower(env, speed=10.0), "expert": lambda: RuleBasedExpert(env)}.get(name)
+        scripted = driver() if driver is not None else None
+        done = False
+        while not done and len(problems) < 2 * n_steps:
+            action = rng.uniform(-1.0, 1.0, 2) if scripted is None else scripted.predict(obs)[0]
+            scene = env.unwrapped.scene()
+            problems.append((scene, scene.to_physical(action)))
+            problems.append((scene, scene.to_physical(rng.uniform(-1.0, 1.0, 2))))
+            obs, _, terminated, truncated, _ = env.step(np.asarray(action, dtype=np.float32))
+            done = terminated or truncated
+        env.close()
+        episode += 1
+    return problems
+
+
+def synthetic_problems(n: int, seed: int = 0) -> list[tuple[Scene, np.ndarray]]:
+    """``n`` synthetic scenes (:func:`random_scenes`) with uniform random actions."""
+    rng = np.random.default_rng(seed + 1)
+    return [(scene, scene.to_physical(rng.uniform(-1.0, 1.0, 2))) for scene in random_scenes(n, seed)]
+
+
+def violated_classes(flt: SafetyFilter, scene: Scene, u: np.ndarray, margin: float) -> list[str]:
+    """
+    Which kinds of row the physical action ``u`` breaks at margin ``margin`` (exact condition, normalised, filter
+    tolerance): ``road`` (kerb and lane-corridor rows), ``ahead`` (obstacle rows braking helps, ``A_i0 < 0``),
+    ``behind`` (obstacle rows braking makes worse, ``A_i0 > 0``), ``fixed`` (obstacle rows the acceleration does not
+    change).
+    """
+    rows, road = flt.rows(scene)
+    q = np.array([u[0], np.tan(u[1])])
+    matrix, _ = rows.linearize(q)
+    norms = np.maximum(np.hypot(matrix[:, 0], matrix[:, 1]), 1e-12)
+    broken = (rows.values(q) - margin) / norms < -flt.tol
+    kinds = []
+    for i in np.flatnonzero(broken):
+        slope = matrix[i, 0] / norms[i]
+        kinds.append("road" if road[i] else "ahead" if slope < -1e-9 else "behind" if slope > 1e-9 else "fixed")
+    return sorted(set(kinds))
+
+
+def fuzz(problems: list[tuple[Scene, np.ndarray, str]], seed: int = 0) -> dict[str, Any]:
+    """Solve every problem with both back-ends in every configuration; counts of agreement and of raw soft u_RL."""
+    rng = np.random.default_rng(seed + 2)
+    percentiles = rng.uniform(0.0, 1.0, len(problems))
+    results: dict[str, Any] = {}
+    for rows in ROW_SETS:
+        for margin, gain in CONFIGS:
+            key = f"{rows}/{margin}/gain{gain:g}"
+            filters = {b: SafetyFilter(constraints=rows, margin_gain=gain, backend=b) for b in BACKENDS}
+            counts: Counter = Counter()
+            raw_classes: dict[str, Counter] = {b: Counter() for b in BACKENDS}
+            max_action_diff, start = 0.0, time.perf_counter()
+            disagreements = []
+            for k, (scene, u_rl, source) in enumerate(problems):
+                sigma = 0.0 if margin == "direct" else float(percentiles[k])
+                out = {b: filters[b].solve(scene, u_rl, sigma) for b in BACKENDS}
+                counts[f"{source}:problems"] += 1
+                same = all(
+                    getattr(out["fast"], name) == getattr(out["cvxpy"], name) for name in ("stage", "intervened", "meets_rows")
+                )
+                counts[f"{source}:agree"] += same
+                if same:
+                    max_action_diff = max(max_action_diff, float(np.max(np.abs(out["fast"].action - out["cvxpy"].action))))
+                elif len(disagreements) < 20:
+                    disagreements.append(
+                        {b: (out[b].stage, out[b].intervened, out[b].meets_rows) for b in BACKENDS} | {"index": k}
+                    )
+                for b in BACKENDS:
+                    r = out[b]
+                    counts[f"{source}:{b}:stage:{r.stage}"] += 1
+                    if r.stage == "soft" and not r.intervened and not r.meets_rows:
+                        counts[f"{source}:{b}:raw_soft"] += 1
+                        if source == "real":
+                            raw_classes[b]["+".join(violated_classes(filters[b], scene, u_rl, filters[b].margin(scene.dt, 0.0)))] += 1
+            results[key] = {
+                "counts": dict(counts),
+                "max_action_diff_when_agreeing": max_action_diff,
+                "raw_soft_classes_real": {b: dict(c) for b, c in raw_classes.items()},
+                "disagreements": disagreements,
+                "seconds": time.perf_counter() - start,
+            }
+            real, synth = counts["real:problems"], counts["synthetic:problems"]
+            print(
+                f"{key:22s} agree real {counts['real:agree']}/{real} ({100 * counts['real:agree'] / max(real, 1):.2f} %), "
+                f"synthetic {counts['synthetic:agree']}/{synth}; raw soft u_RL (real, fast/cvxpy) "
+                f"{counts['real:fast:raw_soft']}/{counts['real:cvxpy:raw_soft']} "
+                f"({100 * counts['real:fast:raw_soft'] / max(real, 1):.3f} %); classes {dict(raw_classes['fast'])}; "
+                f"max |du| {max_action_diff:.1e}; {time.perf_counter() - start:.0f} s",
+                flush=True,
+            )
+    return results
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--real", type=int, default=6000, help="environment steps to collect (2 problems each)")
+    parser.add_argument("--synthetic", type=int, default=2000, help="synthetic problems")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=None, help="JSON file for the results")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    start = time.perf_counter()
+    problems = [(s, u, "real") for s, u in real_problems(args.real, args.seed)]
+    problems += [(s, u, "synthetic") for s, u in synthetic_problems(args.synthetic, args.seed)]
+    print(f"{len(problems)} problems collected in {time.perf_counter() - start:.0f} s", flush=True)
+    results = fuzz(problems, args.seed)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        summary = {"args": vars(args) | {"out": str(args.out)}, "n_problems": len(problems), "results": results}
+        args.out.write_text(json.dumps(summary, indent=1))
+
+
+if __name__ == "__main__":
+    main()
