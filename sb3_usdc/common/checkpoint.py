@@ -28,6 +28,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_usdc.common.utils import check_integer
+
 AlgorithmT = TypeVar("AlgorithmT", bound=OffPolicyAlgorithm)
 
 
@@ -105,10 +107,12 @@ class ResumableCheckpointCallback(BaseCallback):
     :param save_path: folder of the checkpoints
     :param name_prefix: prefix of every checkpoint's folder name
     :param verbose: 1 prints where each checkpoint goes
+    :raises ValueError: for a ``save_freq`` that is not an integer >= 1
     """
 
     def __init__(self, save_freq: int, save_path: str | Path, name_prefix: str = "checkpoint", verbose: int = 0):
         super().__init__(verbose)
+        check_integer("save_freq", save_freq, 1)
         self.save_freq = save_freq
         self.save_path = Path(save_path)
         self.name_prefix = name_prefix

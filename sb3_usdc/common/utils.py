@@ -23,6 +23,11 @@ def check_range(name: str, value: float, low: float, high: float, low_open: bool
         raise ValueError(f"{name} must be in {interval}, got {value!r}")
 
 
+def is_integer(value: object) -> bool:
+    """Whether ``value`` is an integer (a Python or numpy one; not a float, not a bool)."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
 def check_integer(name: str, value: int, low: int) -> None:
     """
     Raise a ``ValueError`` naming the hyper-parameter unless ``value`` is an integer (not a float or bool) ``>= low``.
@@ -31,5 +36,5 @@ def check_integer(name: str, value: int, low: int) -> None:
     :param value: its value
     :param low: smallest allowed value
     """
-    if not isinstance(value, numbers.Integral) or isinstance(value, bool) or value < low:
+    if not is_integer(value) or value < low:
         raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")

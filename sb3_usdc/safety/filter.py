@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sb3_usdc.common.utils import check_integer
+from sb3_usdc.common.utils import check_integer, is_integer
 from sb3_usdc.safety.constraints import (
     ROAD_MODELS,
     BarrierPairs,
@@ -316,10 +316,9 @@ class SafetyFilter:
             raise ValueError(f"Unknown soft_steering {soft_steering!r}, expected one of {SOFT_STEERINGS}")
         if margin_form not in MARGIN_FORMS:
             raise ValueError(f"Unknown margin form {margin_form!r}, expected one of {MARGIN_FORMS}")
-        check_integer("n_obstacles", n_obstacles, 0)
-        check_integer("n_boundary", n_boundary, 0)
-        if n_obstacles + n_boundary == 0:
-            raise ValueError("n_obstacles and n_boundary must not both be 0")
+        counts = (n_obstacles, n_boundary)
+        if not all(is_integer(n) and n >= 0 for n in counts) or n_obstacles + n_boundary == 0:
+            raise ValueError(f"n_obstacles and n_boundary must be integers >= 0, not both 0, got {counts}")
         if not 0.0 < decay <= 1.0:
             raise ValueError(f"decay (lambda) must be in (0, 1], got {decay}")
         if max_lateral_acceleration is not None and not max_lateral_acceleration > 0.0:
