@@ -64,8 +64,7 @@ def real_problems(n_steps: int, seed: int = 0) -> list[tuple[Scene, np.ndarray]]
         name, frequency = DRIVERS[episode % len(DRIVERS)], FREQUENCIES[(episode // len(DRIVERS)) % len(FREQUENCIES)]
         env = gym.make(ENV_ID, config={"policy_frequency": frequency})
         obs, _ = env.reset(seed=seed * 100_000 + episode)
-        driver = {"follower": lambda: LaneFollower(env, speed=10.0), "expert": lambda: RuleBasedExpert(env)}.get(name)
-        scripted = driver() if driver is not None else None
+        scripted = LaneFollower(env, speed=10.0) if name == "follower" else RuleBasedExpert(env) if name == "expert" else None
         done = False
         while not done and len(problems) < 2 * n_steps:
             action = rng.uniform(-1.0, 1.0, 2) if scripted is None else scripted.predict(obs)[0]
