@@ -27,7 +27,7 @@ Conventions (SI units, world frame, angles in radians):
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -81,14 +81,18 @@ class Scene:
     obstacle_predictions: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 2)))
 
     def __post_init__(self) -> None:
+        self._validate()
+        self._freeze()
+
+    def _validate(self) -> None:
+        """The checks of the class docstring; array fields become float64 arrays."""
+
         def as_array(name: str, shape: tuple[int | None, ...]) -> None:
-            # a read-only copy: a validated record cannot be changed afterwards (nor through the caller's array)
-            value = np.array(getattr(self, name), dtype=np.float64)
+            value = np.asarray(getattr(self, name), dtype=np.float64)
             if value.ndim != len(shape) or any(s is not None and s != v for s, v in zip(shape, value.shape, strict=True)):
                 raise ValueError(f"Scene.{name} must have shape {shape} (None = any), got {value.shape}")
             if value.size and not (-MAX_MAGNITUDE <= value.min() and value.max() <= MAX_MAGNITUDE):  # NaN fails too
                 raise ValueError(f"Scene.{name} must be finite, every entry within +-{MAX_MAGNITUDE:g}, got {value}")
-            value.flags.writeable = False
             object.__setattr__(self, name, value)
 
         as_array("ego_state", (4,))
@@ -133,6 +137,18 @@ class Scene:
             raise ValueError(
                 f"Scene steering bounds must lie inside (-pi/2, pi/2), got {self.action_low[1]} and {self.action_high[1]}"
             )
+
+    def _freeze(self) -> None:
+        """
+        Replace every array field (whatever its name or dtype) by a read-only copy: a validated record cannot be
+        changed afterwards, neither through its own arrays nor through the caller's.
+        """
+        for name in (f.name for f in fields(self)):
+            value = getattr(self, name)
+            if isinstance(value, np.ndarray):
+                frozen = value.copy()
+                frozen.flags.writeable = False
+                object.__setattr__(self, name, frozen)
 
     def ego_circle_centers(self) -> np.ndarray:
         """Centres of the three ego circles (m), shape (3, 2)."""
