@@ -39,7 +39,7 @@ import torch
 
 from sb3_usdc.envs import ENV_ID, register_envs
 from sb3_usdc.experts import LaneFollower, RuleBasedExpert
-from sb3_usdc.safety.filter import SafetyFilter
+from sb3_usdc.safety.filter import LEAST_VIOLATION_SPEED, FilterResult, LinearRows, SafetyFilter
 from sb3_usdc.safety.scene import Scene
 from sb3_usdc.safety.synthetic import random_scenes
 
@@ -49,6 +49,8 @@ CONFIGS = (("direct", 1.0), ("usdc", 1.0), ("usdc", 20.0))
 """(margin, margin_gain): ``direct`` solves with sigma 0, ``usdc`` with a uniform percentile."""
 ROW_SETS = ("paper", "path")
 BACKENDS = ("fast", "cvxpy")
+GRID = 81
+"""Lattice points per input of the search for an action better than a raw soft ``u_RL`` (:func:`raw_soft_evidence`)."""
 
 
 def real_problems(n_steps: int, seed: int = 0) -> list[tuple[Scene, np.ndarray]]:
@@ -103,8 +105,72 @@ def violated_classes(flt: SafetyFilter, scene: Scene, u: np.ndarray, margin: flo
     return sorted(set(kinds))
 
 
+def raw_soft_evidence(flt: SafetyFilter, scene: Scene, u_rl: np.ndarray, grid: int = GRID) -> dict[str, Any]:
+    """
+    Is there a better action than ``u_RL`` where the soft stage returns it as it is? A search of the filter's own box
+    (:meth:`SafetyFilter.qp_box` with its steering limits) on a ``grid x grid`` lattice plus ``u_RL``, on the exact
+    rows at the soft stage's margin ``W(0)``, violations normalised by the rows' gradient norms at ``u_RL`` (the
+    filter's units):
+
+    * ``reachable``: some lattice action meets every row ``u_RL`` breaks;
+    * ``best_gain``: the largest drop of the total violation (all rows) over the lattice, as a share of ``u_RL``'s;
+    * ``pareto_gain``: the same among actions that make no row worse (a "better action" in every row's sense);
+    * ``overlapping``: a broken row's ``h`` is already negative (the ego is over the line now: no input undoes that
+      within one step);
+    * ``slow``: the ego moves below ``LEAST_VIOLATION_SPEED`` (the soft stage then keeps u_RL's steering).
+    """
+    low, high = flt.qp_box(scene)
+    target = np.clip(np.array([u_rl[0], np.tan(u_rl[1])]), low, high)
+    low, high = flt.steering_limits(low, high, target, scene.ego_state[2], scene.wheelbase)
+    rows, _ = flt.rows(scene)
+    margin = flt.margin(scene.dt, 0.0)
+    norms = LinearRows.around(rows, target).norms
+    a, t = (g.ravel() for g in np.meshgrid(np.linspace(low[0], high[0], grid), np.linspace(low[1], high[1], grid)))
+    a, t = np.append(a, target[0]), np.append(t, target[1])
+    values = rows.coefficients @ np.stack([np.ones_like(a), a, t, a * t, t * t])  # g_i(u) of every lattice point
+    violation = np.maximum(0.0, -(values - margin) / norms[:, None])  # (rows, points), the last point u_RL
+    own = violation[:, -1]
+    broken = own > flt.tol
+    total, own_total = violation.sum(axis=0), own.sum()
+    no_worse = np.all(violation <= own[:, None] + 1e-12, axis=0)
+    return {
+        "reachable": bool(np.any(np.all(violation[broken] <= flt.tol, axis=0))),
+        "best_gain": float((own_total - total.min()) / own_total),
+        "pareto_gain": float((own_total - total[no_worse].min()) / own_total),
+        "overlapping": bool(np.any(rows.h[broken] < 0.0)),
+        "slow": bool(scene.ego_state[2] < LEAST_VIOLATION_SPEED),
+    }
+
+
+def executed_label(result: FilterResult) -> str:
+    """The wrapper's ``info["safety"]["executed"]`` before the vote (``HOCBFSafetyFilter.action``)."""
+    owner = "cbf" if result.intervened else "rl"
+    return owner if result.meets_rows else f"{owner}-unsafe"
+
+
+def summarise_evidence(cases: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per class of broken rows: how many raw soft ``u_RL``, and what the search for a better action found."""
+    summary: dict[str, Any] = {}
+    for kind in sorted({case["classes"] for case in cases}):
+        group = [case for case in cases if case["classes"] == kind]
+        summary[kind] = {
+            "n": len(group),
+            "reachable": sum(case["reachable"] for case in group),
+            "overlapping": sum(case["overlapping"] for case in group),
+            "slow": sum(case["slow"] for case in group),
+            "max_best_gain": max(case["best_gain"] for case in group),
+            "median_best_gain": float(np.median([case["best_gain"] for case in group])),
+            "max_pareto_gain": max(case["pareto_gain"] for case in group),
+            "median_pareto_gain": float(np.median([case["pareto_gain"] for case in group])),
+        }
+    return summary
+
+
 def fuzz(problems: list[tuple[Scene, np.ndarray, str]], seed: int = 0) -> dict[str, Any]:
-    """Solve every problem with both back-ends in every configuration; counts of agreement and of raw soft u_RL."""
+    """
+    Solve every problem with both back-ends in every configuration: counts of agreement (stage and executed label),
+    of stages and of raw soft ``u_RL`` (with :func:`raw_soft_evidence` for the real ones, fast back-end).
+    """
     rng = np.random.default_rng(seed + 2)
     percentiles = rng.uniform(0.0, 1.0, len(problems))
     results: dict[str, Any] = {}
@@ -113,46 +179,53 @@ def fuzz(problems: list[tuple[Scene, np.ndarray, str]], seed: int = 0) -> dict[s
             key = f"{rows}/{margin}/gain{gain:g}"
             filters = {b: SafetyFilter(constraints=rows, margin_gain=gain, backend=b) for b in BACKENDS}
             counts: Counter = Counter()
-            raw_classes: dict[str, Counter] = {b: Counter() for b in BACKENDS}
+            evidence: list[dict[str, Any]] = []
             max_action_diff, start = 0.0, time.perf_counter()
             disagreements = []
             for k, (scene, u_rl, source) in enumerate(problems):
                 sigma = 0.0 if margin == "direct" else float(percentiles[k])
                 out = {b: filters[b].solve(scene, u_rl, sigma) for b in BACKENDS}
                 counts[f"{source}:problems"] += 1
-                same = all(
-                    getattr(out["fast"], name) == getattr(out["cvxpy"], name) for name in ("stage", "intervened", "meets_rows")
-                )
+                fast, reference = out["fast"], out["cvxpy"]
+                same = fast.stage == reference.stage and executed_label(fast) == executed_label(reference)
                 counts[f"{source}:agree"] += same
                 if same:
-                    max_action_diff = max(max_action_diff, float(np.max(np.abs(out["fast"].action - out["cvxpy"].action))))
+                    max_action_diff = max(max_action_diff, float(np.max(np.abs(fast.action - reference.action))))
                 elif len(disagreements) < 20:
                     disagreements.append(
-                        {b: (out[b].stage, out[b].intervened, out[b].meets_rows) for b in BACKENDS} | {"index": k}
+                        {b: (out[b].stage, executed_label(out[b]), out[b].statuses) for b in BACKENDS} | {"index": k}
                     )
                 for b in BACKENDS:
                     r = out[b]
                     counts[f"{source}:{b}:stage:{r.stage}"] += 1
+                    counts[f"{source}:{b}:executed:{executed_label(r)}"] += 1
                     if r.stage == "soft" and not r.intervened and not r.meets_rows:
                         counts[f"{source}:{b}:raw_soft"] += 1
-                        if source == "real":
-                            raw_classes[b]["+".join(violated_classes(filters[b], scene, u_rl, filters[b].margin(scene.dt, 0.0)))] += 1
+                if source == "real" and fast.stage == "soft" and not fast.intervened and not fast.meets_rows:
+                    kinds = violated_classes(filters["fast"], scene, u_rl, filters["fast"].margin(scene.dt, 0.0))
+                    evidence.append({"index": k, "classes": "+".join(kinds)} | raw_soft_evidence(filters["fast"], scene, u_rl))
+            real, synth = counts["real:problems"], counts["synthetic:problems"]
             results[key] = {
                 "counts": dict(counts),
+                "agreement_real": counts["real:agree"] / max(real, 1),
+                "agreement_all": (counts["real:agree"] + counts["synthetic:agree"]) / max(real + synth, 1),
                 "max_action_diff_when_agreeing": max_action_diff,
-                "raw_soft_classes_real": {b: dict(c) for b, c in raw_classes.items()},
+                "raw_soft_real": counts["real:fast:raw_soft"] / max(real, 1),
+                "raw_soft_evidence_real": summarise_evidence(evidence),
+                "raw_soft_cases_real": evidence,
                 "disagreements": disagreements,
                 "seconds": time.perf_counter() - start,
             }
-            real, synth = counts["real:problems"], counts["synthetic:problems"]
             print(
-                f"{key:22s} agree real {counts['real:agree']}/{real} ({100 * counts['real:agree'] / max(real, 1):.2f} %), "
+                f"{key:22s} agree real {counts['real:agree']}/{real} ({100 * results[key]['agreement_real']:.3f} %), "
                 f"synthetic {counts['synthetic:agree']}/{synth}; raw soft u_RL (real, fast/cvxpy) "
                 f"{counts['real:fast:raw_soft']}/{counts['real:cvxpy:raw_soft']} "
-                f"({100 * counts['real:fast:raw_soft'] / max(real, 1):.3f} %); classes {dict(raw_classes['fast'])}; "
-                f"max |du| {max_action_diff:.1e}; {time.perf_counter() - start:.0f} s",
+                f"({100 * results[key]['raw_soft_real']:.3f} %); max |du| {max_action_diff:.1e}; "
+                f"{time.perf_counter() - start:.0f} s",
                 flush=True,
             )
+            for kind, found in results[key]["raw_soft_evidence_real"].items():
+                print(f"    {kind or '-'}: {found}", flush=True)
     return results
 
 
