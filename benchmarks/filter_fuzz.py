@@ -19,7 +19,8 @@ the returned actions where the stages agree, and the share of real problems wher
 it is although it breaks a row (``soft``, not intervened, not meeting the rows) per back-end, with the classes of
 the rows it breaks.
 
-Usage (one core, ~5-8 minutes)::
+Usage (one core, ~5 minutes on the shared 2-core machine: 48 s to collect 14,000 problems, 27-66 s per
+configuration; ``benchmarks/RESULTS.md``, "Safety-filter fuzz")::
 
     OMP_NUM_THREADS=1 python -m benchmarks.filter_fuzz --real 6000 --synthetic 2000 --out benchmarks/results/filter_fuzz.json
 """
@@ -149,15 +150,17 @@ def executed_label(result: FilterResult) -> str:
 
 
 def summarise_evidence(cases: list[dict[str, Any]]) -> dict[str, Any]:
-    """Per class of broken rows: how many raw soft ``u_RL``, and what the search for a better action found."""
+    """
+    Per class of broken rows and speed (``slow``: below ``LEAST_VIOLATION_SPEED``, ``moving``): how many raw soft
+    ``u_RL``, and what the search for a better action found.
+    """
     summary: dict[str, Any] = {}
-    for kind in sorted({case["classes"] for case in cases}):
-        group = [case for case in cases if case["classes"] == kind]
-        summary[kind] = {
+    for kind in sorted({(case["classes"], case["slow"]) for case in cases}):
+        group = [case for case in cases if (case["classes"], case["slow"]) == kind]
+        summary[f"{kind[0]}/{'slow' if kind[1] else 'moving'}"] = {
             "n": len(group),
             "reachable": sum(case["reachable"] for case in group),
             "overlapping": sum(case["overlapping"] for case in group),
-            "slow": sum(case["slow"] for case in group),
             "max_best_gain": max(case["best_gain"] for case in group),
             "median_best_gain": float(np.median([case["best_gain"] for case in group])),
             "max_pareto_gain": max(case["pareto_gain"] for case in group),

@@ -4,6 +4,7 @@ check of vectorised filters, an immutable Scene, and checkpoints behind the filt
 from __future__ import annotations
 
 import dataclasses
+import pickle
 import warnings
 
 import gymnasium as gym
@@ -305,3 +306,16 @@ def test_checkpoint_behind_the_filter_resumes_exactly(backend, tmp_path):
     for field in ("observations", "actions", "masks"):
         np.testing.assert_array_equal(getattr(first, field)[:total], getattr(second, field)[:total], err_msg=field)
     np.testing.assert_array_equal(uninterrupted.uncertainty_tracker.ju.filled, resumed.uncertainty_tracker.ju.filled)
+
+
+def test_pickled_filter_drops_its_estimator_and_learn_asks_for_it_again(tmp_path):
+    model = USDC("MlpPolicy", usdc_filtered_env(), **TINY)
+    model.learn(16, callback=SafetyFilterCallback())
+    live = model.get_env().envs[0].env
+    assert not filters_without_estimator(model.get_env()) and live.estimator.policy is model.policy
+    clone = pickle.loads(pickle.dumps(live))
+    assert clone.estimator is None and clone.needs_estimator() and live.estimator is not None
+    model.save(tmp_path / "model.zip")
+    loaded = USDC.load(tmp_path / "model.zip", env=clone)
+    with pytest.raises(RuntimeError, match="callback=SafetyFilterCallback"):  # not the frozen copy of the old critics
+        loaded.learn(16, reset_num_timesteps=False)

@@ -9,8 +9,12 @@ phase and the next collection, where the run has nothing half done; :func:`load_
 ``model.learn(total_timesteps - model.num_timesteps, reset_num_timesteps=False)`` then continues as the uninterrupted
 run would (``tests/test_checkpoint.py``).
 
-An environment that cannot be pickled (e.g. one wrapped in the safety filter, whose cvxpy problem cannot be) is not
-stored: pass ``env`` to :func:`load_checkpoint`; the run then goes on from a reset of that environment, not exactly.
+An environment wrapped in the safety filter pickles with both QP back-ends (the cvxpy back-end drops its built
+problems and rebuilds them at its next solve; the filter drops its uncertainty estimator), so it is stored, and a run
+behind the filter resumes exactly as well (``tests/test_reliability.py``); in mode ``"usdc"`` pass
+``SafetyFilterCallback`` to the resumed ``learn()`` again (``learn()`` raises otherwise). An environment that cannot
+be pickled is not stored (with a warning): pass ``env`` to :func:`load_checkpoint`; the run then goes on from a reset
+of that environment, not exactly.
 """
 
 from __future__ import annotations

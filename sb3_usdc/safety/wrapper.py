@@ -144,10 +144,15 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
     :attr:`last_report`): ``executed_action`` (the normalised action sent to the environment: store it in the
     replay buffer), ``executed`` (:data:`EXECUTED`), ``rl_action``, ``cbf_action``, ``intervened``, ``stage``,
     ``max_violation``, ``ttcbf_residual``, ``linearizations``, ``min_h``, ``n_rows``, ``solve_time``, ``filter_time``,
-    ``margin``, ``sigma_ju``, ``p`` and ``vote_share``. A non-finite action raises ``ValueError`` in every mode.
+    ``margin``, ``sigma_ju``, ``p`` and ``vote_share``. A non-finite action or observation raises ``ValueError`` in
+    every mode, and so does a non-finite sigma_JU, percentile or CVaR of ``u_RL`` in mode ``"usdc"`` (a sensor fault or
+    diverged critics must stop the filter, not shrink its margin: ``docs/safety_filter.md``, "Reliability").
 
     The environment must offer ``env.unwrapped.scene()`` returning a :class:`~sb3_usdc.safety.scene.Scene`.
-    The cvxpy problems are built lazily in the process that steps the environment and are never pickled.
+    The cvxpy problems are built lazily in the process that steps the environment and are never pickled; nor is the
+    estimator (:meth:`__getstate__`): with both back-ends a filtered environment pickles (checkpoints store it), and
+    after unpickling mode ``"usdc"`` needs ``SafetyFilterCallback`` or :func:`~sb3_usdc.safety.callbacks.attach_model`
+    again.
 
     :param env: environment with a 2-D ``Box(-1, 1)`` action space
     :param mode: ``"usdc"``, ``"direct"`` or ``"off"``
@@ -193,6 +198,15 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
     def set_safety_estimator(self, estimator: Estimator | None) -> None:
         """Attach (or, with None, detach) the uncertainty estimator used in mode ``"usdc"``."""
         self.estimator = estimator
+
+    def __getstate__(self) -> dict[str, Any]:
+        """
+        Pickled without its estimator (and, through :class:`~sb3_usdc.safety.cvxpy_backend.CvxpyQP`, without built
+        cvxpy problems): a pickled estimator would be a frozen copy of the model's critics and running buffers, which
+        the unpickled filter (a checkpoint's environment, a copy sent to another process) would go on using, stale,
+        without a word. Unpickled, a filter in mode ``"usdc"`` needs an estimator again (``learn()`` says so).
+        """
+        return {**self.__dict__, "estimator": None, "_warned_default": False}
 
     def needs_estimator(self) -> bool:
         """Whether stepping would raise for want of an estimator: mode ``"usdc"``, none of its own, no process default."""
