@@ -9,8 +9,12 @@ phase and the next collection, where the run has nothing half done; :func:`load_
 ``model.learn(total_timesteps - model.num_timesteps, reset_num_timesteps=False)`` then continues as the uninterrupted
 run would (``tests/test_checkpoint.py``).
 
-An environment that cannot be pickled (e.g. one wrapped in the safety filter, whose cvxpy problem cannot be) is not
-stored: pass ``env`` to :func:`load_checkpoint`; the run then goes on from a reset of that environment, not exactly.
+An environment wrapped in the safety filter pickles with both QP back-ends (the cvxpy back-end drops its built
+problems and rebuilds them at its next solve; the filter drops its uncertainty estimator), so it is stored, and a run
+behind the filter resumes exactly as well (``tests/test_reliability.py``); in mode ``"usdc"`` pass
+``SafetyFilterCallback`` to the resumed ``learn()`` again (``learn()`` raises otherwise). An environment that cannot
+be pickled is not stored (with a warning): pass ``env`` to :func:`load_checkpoint`; the run then goes on from a reset
+of that environment, not exactly.
 """
 
 from __future__ import annotations
@@ -27,6 +31,8 @@ import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import VecEnv
+
+from sb3_usdc.common.utils import check_integer
 
 AlgorithmT = TypeVar("AlgorithmT", bound=OffPolicyAlgorithm)
 
@@ -105,10 +111,12 @@ class ResumableCheckpointCallback(BaseCallback):
     :param save_path: folder of the checkpoints
     :param name_prefix: prefix of every checkpoint's folder name
     :param verbose: 1 prints where each checkpoint goes
+    :raises ValueError: for a ``save_freq`` that is not an integer >= 1
     """
 
     def __init__(self, save_freq: int, save_path: str | Path, name_prefix: str = "checkpoint", verbose: int = 0):
         super().__init__(verbose)
+        check_integer("save_freq", save_freq, 1)
         self.save_freq = save_freq
         self.save_path = Path(save_path)
         self.name_prefix = name_prefix

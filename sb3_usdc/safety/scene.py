@@ -29,16 +29,22 @@ Conventions (SI units, world frame, angles in radians):
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
+
+MAX_MAGNITUDE = 1e9
+"""Largest magnitude of any entry of a :class:`Scene` (SI units): the rows multiply up to four such numbers, which
+stays far from float64's overflow (1e308); a million kilometres, velocities and times alike are far below it."""
 
 
 @dataclass(frozen=True)
 class Scene:
     """
     One control step's geometry for the safety filter (see the module docstring for conventions).
+
+    Immutable: the arrays are read-only copies of the arguments, so a validated scene cannot be changed afterwards
+    (writing into one raises numpy's ``ValueError: assignment destination is read-only``).
 
     :param ego_state: ``[x, y, v, phi]`` of the E23 reference point, shape (4,)
     :param wheelbase: wheelbase ``L`` (m)
@@ -58,9 +64,9 @@ class Scene:
         (M = K) without ``prediction_owners``
     :param prediction_owners: the obstacle circle (index into ``obstacle_centers``) of each predicted trajectory, shape
         (M,) (empty: trajectory ``k`` is circle ``k``'s)
-    :raises ValueError: for arrays of the wrong shape or with non-finite entries, obstacle arrays of different
-        lengths, a non-positive (or non-finite) wheelbase, radius or ``dt``, ``action_low >= action_high`` or steering
-        bounds outside ``(-pi/2, pi/2)``
+    :raises ValueError: for arrays of the wrong shape or with non-finite entries (or entries beyond
+        :data:`MAX_MAGNITUDE`), obstacle arrays of different lengths, a non-positive (or non-finite) wheelbase, radius or
+        ``dt``, ``action_low >= action_high`` or steering bounds outside ``(-pi/2, pi/2)``
     """
 
     ego_state: np.ndarray
@@ -81,12 +87,18 @@ class Scene:
     prediction_owners: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
 
     def __post_init__(self) -> None:
+        self._validate()
+        self._freeze()
+
+    def _validate(self) -> None:
+        """The checks of the class docstring; array fields become float64 arrays."""
+
         def as_array(name: str, shape: tuple[int | None, ...]) -> None:
             value = np.asarray(getattr(self, name), dtype=np.float64)
             if value.ndim != len(shape) or any(s is not None and s != v for s, v in zip(shape, value.shape, strict=True)):
                 raise ValueError(f"Scene.{name} must have shape {shape} (None = any), got {value.shape}")
-            if not math.isfinite(value.sum()):  # NaN or inf anywhere (or a sum beyond 1e308); ~1 us, np.isfinite ~2
-                raise ValueError(f"Scene.{name} must be finite, got {value}")
+            if value.size and not (-MAX_MAGNITUDE <= value.min() and value.max() <= MAX_MAGNITUDE):  # NaN fails too
+                raise ValueError(f"Scene.{name} must be finite, every entry within +-{MAX_MAGNITUDE:g}, got {value}")
             object.__setattr__(self, name, value)
 
         as_array("ego_state", (4,))
@@ -125,17 +137,17 @@ class Scene:
                 "Scene.prediction_owners must come with obstacle_predictions and name every obstacle circle "
                 f"(indices 0 to {len(self.obstacle_centers) - 1}), got {owners}"
             )
-        if self.path_box_entry is not None and not math.isfinite(self.path_box_entry):
-            raise ValueError(f"Scene.path_box_entry must be finite or None, got {self.path_box_entry}")
+        if self.path_box_entry is not None and not abs(self.path_box_entry) <= MAX_MAGNITUDE:
+            raise ValueError(f"Scene.path_box_entry must be None or within +-{MAX_MAGNITUDE:g}, got {self.path_box_entry}")
         n_obstacles = len(self.obstacle_centers)
         if len(self.obstacle_radii) != n_obstacles or len(self.obstacle_velocities) != n_obstacles:
             raise ValueError(
                 "Scene.obstacle_centers, obstacle_radii and obstacle_velocities must have the same length, "
                 f"got {n_obstacles}, {len(self.obstacle_radii)}, {len(self.obstacle_velocities)}"
             )
-        if not all(math.isfinite(value) and value > 0 for value in (self.wheelbase, self.ego_radius, self.dt)):
+        if not all(0 < value <= MAX_MAGNITUDE for value in (self.wheelbase, self.ego_radius, self.dt)):  # NaN fails
             raise ValueError(
-                "Scene.wheelbase, ego_radius and dt must be finite and positive, "
+                f"Scene.wheelbase, ego_radius and dt must be finite and positive (at most {MAX_MAGNITUDE:g}), "
                 f"got {self.wheelbase}, {self.ego_radius}, {self.dt}"
             )
         if n_obstacles and self.obstacle_radii.min() <= 0:
@@ -146,6 +158,18 @@ class Scene:
             raise ValueError(
                 f"Scene steering bounds must lie inside (-pi/2, pi/2), got {self.action_low[1]} and {self.action_high[1]}"
             )
+
+    def _freeze(self) -> None:
+        """
+        Replace every array field (whatever its name or dtype) by a read-only copy: a validated record cannot be
+        changed afterwards, neither through its own arrays nor through the caller's.
+        """
+        for name in (f.name for f in fields(self)):
+            value = getattr(self, name)
+            if isinstance(value, np.ndarray):
+                frozen = value.copy()
+                frozen.flags.writeable = False
+                object.__setattr__(self, name, frozen)
 
     def predicted_trajectories(self) -> tuple[np.ndarray, np.ndarray]:
         """
