@@ -20,6 +20,7 @@ Usage::
 
     python -m benchmarks.collision_census stops --episodes 200
     python -m benchmarks.collision_census census --driver expert --episodes 200
+    python -m benchmarks.collision_census table "expert:now=expert.json" "model usdc:before=a.json" "model usdc:after=b.json"
     python -m benchmarks.collision_census census --driver model --model sb3_usdc/data/usdc_intersection.zip \\
         --filter-mode usdc --episodes 200 --seed 777000 --out docs/results/census/usdc.json
 """
@@ -275,9 +276,51 @@ def census(
     return results
 
 
+def census_table(runs: dict[str, dict[str, list[str]]]) -> str:
+    """
+    The census as a Markdown table: per driver (rows) and column (e.g. before / after), SR / FR / CR per task and the
+    collisions by cause.
+
+    :param runs: ``{driver: {column: paths of census JSONs}}`` (their tasks together; a missing task: an empty cell)
+    :return: the table
+    """
+    columns = list(dict.fromkeys(column for paths in runs.values() for column in paths))
+    lines = [
+        "| driver | task | "
+        + " | ".join(f"{c} SR / FR / CR (%)" for c in columns)
+        + " | "
+        + " | ".join(f"{c} collisions by cause" for c in columns)
+        + " |"
+    ]
+    lines.append("|" + "---|" * (2 + 2 * len(columns)))
+    for driver, paths in runs.items():
+        results = {column: {} for column in paths}
+        for column, files in paths.items():
+            for path in files:
+                with open(path) as file:
+                    results[column].update({task: value for task, value in json.load(file).items() if task in TASKS})
+        for task in TASKS:
+            cells, causes = [], []
+            for column in columns:
+                result = results.get(column, {}).get(task)
+                if result is None:
+                    cells.append("")
+                    causes.append("")
+                    continue
+                cells.append(" / ".join(f"{100 * result[k]:.1f}" for k in ("SR", "FR", "CR")))
+                plain = {cause: n for cause, n in result["causes"].items() if "|" not in cause}
+                causes.append(", ".join(f"{cause} {n}" for cause, n in sorted(plain.items())) or "none")
+            if any(cells):
+                lines.append(f"| {driver} | {task} | " + " | ".join(cells) + " | " + " | ".join(causes) + " |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("what", choices=("stops", "census"))
+    parser.add_argument("what", choices=("stops", "census", "table"))
+    parser.add_argument(
+        "runs", nargs="*", help="table: DRIVER:COLUMN=JSON for each census JSON (e.g. 'model usdc:before=a.json')"
+    )
     parser.add_argument("--episodes", type=int, default=200, help="episodes per task")
     parser.add_argument("--seed", type=int, default=20_000, help="episode i is reset with seed + i")
     parser.add_argument("--policy-frequency", type=int, default=10, help="stops: policy frequency (census: 10 Hz)")
@@ -289,6 +332,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--filter-mode", default="off", choices=("off", "usdc", "direct"))
     parser.add_argument("--out", help="write the results as JSON")
     args = parser.parse_args(argv)
+    if args.what == "table":
+        runs: dict[str, dict[str, list[str]]] = {}
+        for spec in args.runs:
+            label, path = spec.split("=", 1)
+            driver, column = label.rsplit(":", 1)
+            runs.setdefault(driver, {}).setdefault(column, []).append(path)
+        print(census_table(runs))
+        return
     start = time.perf_counter()
     tasks = tuple(args.tasks)
     if args.what == "stops":
