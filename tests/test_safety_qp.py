@@ -420,12 +420,17 @@ def linear_ladder(
     target: np.ndarray,
     statuses: list | None = None,
     speed: float = 8.0,
+    lane: np.ndarray | None = None,
 ) -> StageOutcome:
-    """The ladder on rows that are linear in u, ``g_i(u) = A_i u - b_i`` (no margin), over the box LOW, HIGH."""
+    """
+    The ladder on rows that are linear in u, ``g_i(u) = A_i u - b_i`` (no margin), over the box LOW, HIGH; ``lane``
+    marks lane-corridor rows among the road rows (default none).
+    """
     rows = TTCBFRows(h=np.ones(len(rhs)), coefficients=np.column_stack([-rhs, matrix, np.zeros((len(rhs), 2))]))
+    lane = np.zeros(len(rhs), dtype=bool) if lane is None else lane
     problem = LadderProblem(
-        rows=rows, linear=LinearRows.around(rows, target), road=road, low=LOW, high=HIGH, target=target, w_full=0.0,
-        w_plain=0.0, speed=speed,
+        rows=rows, linear=LinearRows.around(rows, target), road=road, lane=lane, low=LOW, high=HIGH, target=target,
+        w_full=0.0, w_plain=0.0, speed=speed,
     )  # fmt: skip
     log = SolveLog()
     outcome = flt._ladder(problem, log)
@@ -442,6 +447,23 @@ def test_soft_stage_brakes_for_the_car_ahead_whatever_the_car_behind_wants():
     assert outcome.stage == "soft" and not outcome.meets_rows
     np.testing.assert_allclose(outcome.u, [-5.0, 0.3], atol=1e-6)
     assert outcome.max_violation == pytest.approx(10.0)  # the rear row is still reported
+
+
+@pytest.mark.parametrize("backend", ["fast", "cvxpy"])
+def test_soft_stage_does_not_brake_for_a_lane_corridor_row(backend):
+    """
+    A drift the steering cannot correct within a step (a road row that no input meets, braking helps a little): as a
+    kerb row the soft stage brakes for it; as a lane-corridor row it leaves it to the steering and keeps u_RL's
+    acceleration (census, seed 777014: braking for the corridor crawled the ego through the box for 7 s).
+    """
+    flt = SafetyFilter(backend=backend)
+    matrix, rhs, road, target = np.array([[-0.1, 1.0]]), np.array([2.0]), np.array([True]), np.array([2.0, 0.3])
+    kerb = linear_ladder(flt, matrix, rhs, road, target)
+    corridor = linear_ladder(flt, matrix, rhs, road, target, lane=np.array([True]))
+    assert kerb.stage == corridor.stage == "soft"
+    assert kerb.u[0] == pytest.approx(-5.0, abs=1e-6)  # braking buys 0.1 per m/s^2 at a weight of rho = 100
+    assert corridor.u[0] == pytest.approx(2.0, abs=1e-6)
+    assert kerb.u[1] == pytest.approx(corridor.u[1])  # the same least-violation steering
 
 
 @pytest.mark.parametrize("backend", ["fast", "cvxpy"])

@@ -14,7 +14,8 @@ returned because a solve failed):
    exact condition is passed over.
 3. ``"relaxed"``: the same with the plain TTCBF margin ``W(0) = Gamma * dt^3`` (skipped when ``W(sigma_JU) = W(0)``).
 4. ``"soft"``: no input meets every row, so only slow down: ``min 1/2 |u - u_RL|^2 + rho * sum(s)`` with an L1
-   slack ``s >= 0`` on every normalised row that braking does not make worse (``A_i0 <= 0``; margin ``W(0)``),
+   slack ``s >= 0`` on every normalised row that braking does not make worse (``A_i0 <= 0``; margin ``W(0)``) except
+   the lane-corridor rows (their drift is the steering's to correct: braking for it crawls the ego through the box),
    the acceleration between ``a_min`` and that of ``u_RL`` and the steering fixed: that of ``u_RL`` if the clipped
    ``u_RL`` meets the road rows, else the solution of the hard QP of the road rows alone (the nearest steering,
    within the lateral-acceleration limits, that keeps the ego on the road; u_RL's if that QP fails). Solved exactly
@@ -196,6 +197,7 @@ class LadderProblem:
     :param rows: the exact TTCBF rows (E25, quadratic in ``u`` for offset circles)
     :param linear: ``rows`` linearised around ``target``
     :param road: True for road rows, shape (k,)
+    :param lane: True for the lane-corridor rows among them (``constraints="path"``), shape (k,)
     :param low: the QP box with the filter's steering limits (:meth:`SafetyFilter.steering_limits`)
     :param high: upper end of that box
     :param target: the clipped ``u_RL``
@@ -207,6 +209,7 @@ class LadderProblem:
     rows: TTCBFRows
     linear: LinearRows
     road: np.ndarray
+    lane: np.ndarray
     low: np.ndarray
     high: np.ndarray
     target: np.ndarray
@@ -404,7 +407,7 @@ class SafetyFilter:
         low, high = self.qp_box(scene)
         target = np.clip(np.array([u_rl[0], np.tan(u_rl[1])]), low, high)
         w_full, w_plain = self.margin(scene.dt, sigma_ju), self.margin(scene.dt, 0.0)
-        rows, road = self.rows(scene)
+        rows, road, lane = self._rows(scene)
         if len(road) == 0:
             outcome = StageOutcome(target, "none", w_full, 0.0, float("inf"), True, 0)
             return self._result(outcome, target, SolveLog(), w_full, 0, float("inf"))
@@ -419,6 +422,7 @@ class SafetyFilter:
             rows=rows,
             linear=LinearRows.around(rows, target),
             road=road,
+            lane=lane,
             low=low,
             high=high,
             target=target,
@@ -440,9 +444,15 @@ class SafetyFilter:
 
         :return: the rows and the road mask, shape (k,)
         """
+        rows, road, _ = self._rows(scene)
+        return rows, road
+
+    def _rows(self, scene: Scene) -> tuple[TTCBFRows, np.ndarray, np.ndarray]:
+        """:meth:`rows` and the mask of the lane-corridor rows (the last road rows; none for the paper's rows)."""
         if self.constraints == "paper":
             pairs = select_pairs(scene, self.n_obstacles, self.n_boundary, self.constant_velocity, self.road_model)
-            return ttcbf_rows(scene.ego_state, pairs, scene.wheelbase, scene.dt, self.decay), ~pairs.is_obstacle
+            rows = ttcbf_rows(scene.ego_state, pairs, scene.wheelbase, scene.dt, self.decay)
+            return rows, ~pairs.is_obstacle, np.zeros(len(rows.h), dtype=bool)
         kerbs = select_pairs(scene, 0, self.n_boundary, self.constant_velocity, self.road_model)
         corridor = self.path_rows.corridor_pairs(scene)
         road = BarrierPairs(
@@ -452,8 +462,10 @@ class SafetyFilter:
         road_rows = ttcbf_rows(scene.ego_state, road, scene.wheelbase, scene.dt, self.path_rows.road_decay)
         path = self.path_rows(scene)
         is_road = np.concatenate([np.zeros(len(path.h), dtype=bool), np.ones(len(road), dtype=bool)])
+        is_lane = np.zeros(len(is_road), dtype=bool)
+        is_lane[len(is_lane) - len(corridor) :] = True
         h = np.concatenate([path.h, road_rows.h])
-        return TTCBFRows(h, np.concatenate([path.coefficients, road_rows.coefficients])), is_road
+        return TTCBFRows(h, np.concatenate([path.coefficients, road_rows.coefficients])), is_road, is_lane
 
     def _result(
         self, outcome: StageOutcome, target: np.ndarray, log: SolveLog, margin: float, n_rows: int, min_h: float
@@ -557,7 +569,9 @@ class SafetyFilter:
         # leave the road.
         steering = self._road_steering(problem, plain, log)
         soft_low, soft_high = np.array([low[0], steering]), np.array([target[0], steering])
-        ahead = linear.matrix[:, 0] <= 0.0
+        # the lane-corridor rows are left to the steering: braking for a drift within the road only slows the ego
+        # where it stands, inside the box in the foes' lanes (census, docs/safety_filter.md "Collision census")
+        ahead = (linear.matrix[:, 0] <= 0.0) & ~problem.lane
         soft_matrix, soft_rhs = linear.matrix[ahead], plain[ahead]
         # rows violated (or satisfied) everywhere in that box only add a constant to the soft objective beyond these
         # bounds: clipping b there leaves the optimum unchanged and keeps the solver's data well scaled
