@@ -205,3 +205,26 @@ def test_a_car_that_may_turn_in_gets_a_row_from_its_turning_trajectory():
         Scene(**{**fields, "prediction_times": times, "obstacle_predictions": straight_on, "prediction_owners": [0, 0, 0]})
     with pytest.raises(ValueError, match="prediction_owners"):
         Scene(**{**fields, "prediction_owners": np.arange(3)})
+
+
+def merger(x: float, speed: float, ego_speed: float = 6.0) -> Scene:
+    """A car 6 m to the right of the path, at ``x``, driving along it at ``speed`` and pulling onto it from 1.5 to 2.5 s."""
+    base = scene(((x, -6.0, 0.0, speed),), speed=ego_speed)
+    times = np.arange(0.0, 6.01, 0.25)
+    shift = np.stack([speed * times, 6.0 * np.clip(times - 1.5, 0.0, 1.0)], axis=1)
+    fields = {name: getattr(base, name) for name in base.__dataclass_fields__}
+    return Scene(**{**fields, "prediction_times": times, "obstacle_predictions": base.obstacle_centers[None] + shift[:, None]})
+
+
+def test_a_faster_merger_close_behind_cuts_in_and_one_with_room_follows():
+    # census case (right turn, seed 20037): a major-road car goes straight into the exit lane the ego turns into, 4 m/s
+    # faster, virtually just behind the ego's rear: it cannot follow (it reacts to the ego only later), so it is a
+    # conflict; 12 m behind, or no faster than the ego and clear of its rear, it has the room to follow: no row
+    settings = PathRows()
+    assert len(settings(merger(-3.0, speed=10.0)).h) > 0
+    assert len(settings(merger(-12.0, speed=10.0)).h) == 0
+    assert len(settings(merger(-6.0, speed=5.0)).h) == 0
+    assert len(settings(merger(-3.0, speed=5.0)).h) > 0  # its front virtually beside the ego's rear: no room even slower
+    assert len(PathRows(merge_headway=1e-6)(merger(-9.0, speed=10.0)).h) == 0  # gap 9 m: room without the headway
+    with pytest.raises(ValueError, match="merge_headway"):
+        PathRows(merge_headway=0.0)

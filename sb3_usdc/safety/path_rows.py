@@ -33,8 +33,10 @@ next lane meets the traffic there), ahead of the ego's front circle. Circles tha
 * **merging ahead later** (it enters the path moving along it, ``w_j . t > merge_cosine |w_j|``, e.g. a car going
   straight into the exit lane the ego turns into; ``w_j`` is the trajectory's velocity where it enters the path):
   a virtual leader at ``s_in - w_j tau_in`` (where it would be now had it been on the path), speed ``w_j . t``, the
-  leader row above; none where that is behind the ego's rear axle (the merger follows the ego). No stop before the
-  box for it: the ego slots in behind it.
+  leader row above; none where that is behind the ego's rear axle and the merger has the room to follow (a gap to the
+  ego's rear of its closing speed times ``merge_headway`` plus its braking distance for it at ``a_b``): else it cuts
+  in and is a conflict like crossing traffic (stop before the box or before ``s_in``, committed otherwise). No stop
+  before the box for a merger ahead: the ego slots in behind it.
 * One row per circle (its smallest ``h``); the rows of the ``n_rows`` smallest ``h`` are kept.
 
 Along the path ``s_dot = v`` and ``s_j`` moves at ``w_j``, so ``h_dot = w_j - v - v a / a_b`` and ``h_ddot = -a -
@@ -119,6 +121,9 @@ class PathRows:
     :param buffer: distance kept to the obstacle's circle or the box entry when stopped (m)
     :param pass_gap: the ego passes first only this long before the obstacle arrives (s)
     :param clear_gap: the ego arrives only this long after the obstacle has left (s)
+    :param merge_headway: a merger virtually behind the ego follows it only with a gap to the ego's rear of at least
+        its closing speed times this (s) plus the distance to brake that speed off at ``braking``; a faster one that is
+        closer cuts in: a conflict, like crossing traffic (the traffic reacts to the ego after 1 s)
     :param merge_cosine: an obstacle that enters the path later moving along it (``w_j . t > merge_cosine |w_j|``)
         merges ahead of the ego rather than crossing its path
     :param crossing_acceleration: acceleration of the ego's own crossing in the pass-first test (m/s^2)
@@ -144,6 +149,7 @@ class PathRows:
     pass_gap: float = 0.5
     clear_gap: float = 0.5
     merge_cosine: float = 0.5
+    merge_headway: float = 1.0
     crossing_acceleration: float = 2.5
     crossing_speed: float = 10.0
     foe_acceleration: float | None = None
@@ -155,7 +161,7 @@ class PathRows:
     def __post_init__(self) -> None:
         if not (0.0 < self.decay <= 1.0 and 0.0 < self.road_decay <= 1.0):
             raise ValueError(f"PathRows.decay and road_decay must be in (0, 1], got {self.decay}, {self.road_decay}")
-        positive = ("braking", "horizon", "time_step", "crossing_acceleration", "crossing_speed")
+        positive = ("braking", "horizon", "time_step", "crossing_acceleration", "crossing_speed", "merge_headway")
         positive += ("foe_top_speed",) + (() if self.foe_acceleration is None else ("foe_acceleration",))
         for name in positive:
             if not getattr(self, name) > 0.0:
@@ -263,6 +269,12 @@ class PathRows:
         # merging ahead (enters the path later, moving along it): a virtual leader at s_in - w tau_in
         merging = ~now & (along_in > self.merge_cosine * np.linalg.norm(entering, axis=1))
         virtual = s_in - along_in * tau_in
+        # a merger virtually behind the ego follows it only where it has the room to: its gap to the ego's rear covers
+        # its closing speed over merge_headway plus braking it off at a_b; else it is a conflict like crossing traffic
+        closing = np.maximum(along_in - v, 0.0)
+        room = virtual <= back - reach - closing * self.merge_headway - closing**2 / (2.0 * self.braking)
+        cutting_in = merging & (virtual <= ego_arc) & ~room
+        merging &= ~cutting_in
         along = np.where(merging, along_in, along)
         target = np.where(merging, virtual, target)
         h_leader = target - front - reach - self.buffer - stopping + along**2 / (2.0 * self.braking)
@@ -277,7 +289,7 @@ class PathRows:
         crossing = ~now & ~merging
         h = np.where(crossing, h_conflict, h_leader)
         speeds = np.where(crossing, 0.0, along)
-        # a merger virtually behind the ego's rear axle follows the ego: no row
+        # a merger virtually behind the ego's rear axle with the room to follow it (not cutting in): no row
         keep = np.flatnonzero(np.where(crossing, relevant & (to_conflict >= full_stop), now | (virtual > ego_arc)))
         keep = keep[np.argsort(h[keep], kind="stable")]
         keep = np.sort(keep[np.unique(owners[keep], return_index=True)[1]])  # one row per circle: its smallest h
