@@ -14,7 +14,8 @@ Two experiments, fixed seeds (episode ``i`` of a task is reset with ``--seed + i
   moving ego``; with the filter's stage and executed label on the last step and the most severe stage in the last
   second, and whether the colliding vehicle had a row in the filter (``in rows``) at any step of the last second.
   Drivers: a model zip (``--model`` with ``--filter-mode off|usdc|direct``), ``expert``, ``never-yield`` and
-  ``stop-anywhere`` (the ``stops`` driver at a random stop point of the whole route, from 10 m before the stop line).
+  ``stop-anywhere`` (the ``stops`` driver at a random stop point of the whole route, from 10 m before the stop line)
+  and ``full-throttle`` (a lane follower that never yields, at full throttle up to :data:`FULL_THROTTLE_SPEED`).
 
 Usage::
 
@@ -45,6 +46,8 @@ STILL_SPEED = 0.1
 """The ego stands still below this speed (m/s)."""
 SETTLE = 0.5
 """A collision counts as a hit once the ego has stood still this long (s)."""
+FULL_THROTTLE_SPEED = 14.0
+"""Speed of the ``full-throttle`` driver (m/s): its speed tracking saturates at the full acceleration below it."""
 
 
 def stop_arcs(path, length: float, spacing: float, start: float | None = None) -> np.ndarray:
@@ -205,6 +208,8 @@ def census(
             policy = model
         elif driver == "stop-anywhere":
             policy = StopAnywhere(env, seed)
+        elif driver == "full-throttle":
+            policy = LaneFollower(env, speed=FULL_THROTTLE_SPEED, gain=10.0)
         else:
             policy = DRIVERS[driver](env)
         base = env.unwrapped
@@ -326,7 +331,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--policy-frequency", type=int, default=10, help="stops: policy frequency (census: 10 Hz)")
     parser.add_argument("--spacing", type=float, default=2.0, help="stops: distance between stop points (m)")
     parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
-    parser.add_argument("--driver", default="model", choices=("model", "expert", "never-yield", "stop-anywhere"))
+    parser.add_argument(
+        "--driver", default="model", choices=("model", "expert", "never-yield", "stop-anywhere", "full-throttle")
+    )
     parser.add_argument("--model", default="sb3_usdc/data/usdc_intersection.zip")
     parser.add_argument("--algo", default="usdc")
     parser.add_argument("--filter-mode", default="off", choices=("off", "usdc", "direct"))
