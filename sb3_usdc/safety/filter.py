@@ -462,8 +462,7 @@ class SafetyFilter:
         road_rows = ttcbf_rows(scene.ego_state, road, scene.wheelbase, scene.dt, self.path_rows.road_decay)
         path = self.path_rows(scene)
         is_road = np.concatenate([np.zeros(len(path.h), dtype=bool), np.ones(len(road), dtype=bool)])
-        is_lane = np.zeros(len(is_road), dtype=bool)
-        is_lane[len(is_lane) - len(corridor) :] = True
+        is_lane = np.concatenate([np.zeros(len(path.h) + len(kerbs), dtype=bool), np.ones(len(corridor), dtype=bool)])
         h = np.concatenate([path.h, road_rows.h])
         return TTCBFRows(h, np.concatenate([path.coefficients, road_rows.coefficients])), is_road, is_lane
 

@@ -291,7 +291,6 @@ class PathRows:
         speeds = np.where(crossing, 0.0, along)
         # a merger virtually behind the ego's rear axle with the room to follow it (not cutting in): no row
         keep = np.flatnonzero(np.where(crossing, relevant & (to_conflict >= full_stop), now | (virtual > ego_arc)))
-        keep = keep[np.argsort(h[keep], kind="stable")]
-        keep = np.sort(keep[np.unique(owners[keep], return_index=True)[1]])  # one row per circle: its smallest h
-        order = keep[np.argsort(h[keep], kind="stable")][: self.n_rows]
+        keep = keep[np.argsort(h[keep], kind="stable")]  # smallest h first
+        order = keep[np.sort(np.unique(owners[keep], return_index=True)[1])][: self.n_rows]  # one row per circle
         return h[order], speeds[order], owners[order]

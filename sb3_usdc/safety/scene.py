@@ -91,7 +91,7 @@ class Scene:
         self._freeze()
 
     def _validate(self) -> None:
-        """The checks of the class docstring; array fields become float64 arrays."""
+        """The checks of the class docstring; array fields become float64 arrays (``prediction_owners`` int64)."""
 
         def as_array(name: str, shape: tuple[int | None, ...]) -> None:
             value = np.asarray(getattr(self, name), dtype=np.float64)
