@@ -177,6 +177,8 @@ def test_a_slow_crossing_car_that_may_speed_up_gets_a_row_with_foe_acceleration(
     assert len(PathRows(foe_acceleration=3.0, foe_top_speed=2.0)(slow).h) == 0  # it cannot speed up: no earlier
     with pytest.raises(ValueError, match="foe_acceleration"):
         PathRows(foe_acceleration=0.0)
+    with pytest.raises(ValueError, match="foe_top_speed"):
+        PathRows(foe_top_speed=-1.0)
 
 
 def test_a_car_that_may_turn_in_gets_a_row_from_its_turning_trajectory():
