@@ -128,7 +128,7 @@ def run(policy_name: str, mode: str, episodes: int, filter_kwargs: dict, env_con
                 negative += report["min_h"] < 0.0
             steered = abs(report["executed_action"][1] - report["rl_action"][1]) > 1e-3
             since_steering = 0 if steered else since_steering + 1
-            lateral = path.project(base.vehicle.position[None])[1][0]
+            lateral = abs(path.project(base.vehicle.position[None])[1][0])
             left_lane |= bool(lateral > LANE_HALF_WIDTH and since_steering <= STEERING_MEMORY)
             steps += 1
             if terminated or truncated:

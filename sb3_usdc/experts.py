@@ -25,6 +25,7 @@ from sb3_usdc.envs.traffic import (
     predicted_circles,
     zone_conflict,
 )
+from sb3_usdc.geometry import to_normalized
 
 ROUTE_MATCH_DISTANCE = 1.5
 """A vehicle inside the box drives a route whose centre line is within this distance of its centre (m)..."""
@@ -75,8 +76,7 @@ class ScriptedDriver:
     def normalise(self, acceleration: float, steering: float) -> np.ndarray:
         """The normalised action in ``[-1, 1]^2`` of a physical command (clipped to the action ranges)."""
         low, high = self.base.action_low, self.base.action_high
-        physical = np.clip([acceleration, steering], low, high)
-        return (2.0 * (physical - low) / (high - low) - 1.0).astype(np.float32)
+        return to_normalized(np.clip([acceleration, steering], low, high), low, high).astype(np.float32)
 
     def command(self) -> tuple[float, float]:
         """Physical ``(a_lon, delta_f)`` for the current state."""
@@ -289,7 +289,8 @@ class RuleBasedExpert(ScriptedDriver):
             # physically in the way counts (braking inside the box for a predicted crossing would stop the ego there)
             in_box = np.all(np.abs(centres) <= BOX_HALF_SIZE, axis=1) & (not committed)
             future = predicted_circles(circles[in_box], velocities[in_box])
-            arcs, laterals = path.project(np.concatenate([circles.reshape(-1, 2), future.reshape(-1, 2)]))
+            arcs, offsets, _ = path.project(np.concatenate([circles.reshape(-1, 2), future.reshape(-1, 2)]))
+            laterals = np.abs(offsets)
             n = len(others)
             gaps, speeds = path_obstacles(
                 path,

@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
+from sb3_usdc.geometry import Polyline
 from sb3_usdc.safety.filter import SafetyFilter, uncertainty_margin
-from sb3_usdc.safety.path_rows import PathRows, project_on_polyline
+from sb3_usdc.safety.path_rows import PathRows
 from sb3_usdc.safety.scene import Scene
 from sb3_usdc.safety.synthetic import SyntheticSceneEnv
 from tests.test_safety_closed_loop import rollout
@@ -19,15 +20,6 @@ def scene(vehicles=(), speed: float = 8.0, **kwargs) -> Scene:
     base = env.scene()
     fields = {name: getattr(base, name) for name in base.__dataclass_fields__}
     return Scene(**{**fields, "path_points": PATH, "path_box_entry": 70.0, **kwargs})
-
-
-def test_projection_on_a_polyline():
-    arcs, laterals, tangents = project_on_polyline(
-        np.array([[1.0, 2.0], [12.0, 3.0], [-2.0, -1.0]]), np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]])
-    )
-    np.testing.assert_allclose(arcs, [1.0, 13.0, -2.0])
-    np.testing.assert_allclose(laterals, [2.0, -2.0, -1.0])  # signed: positive to the left
-    np.testing.assert_allclose(tangents, [[1.0, 0.0], [0.0, 1.0], [1.0, 0.0]])
 
 
 def test_scene_validates_the_path():
@@ -160,7 +152,7 @@ def test_corridor_rows_keep_the_ego_in_its_lane():
             situation = Scene(**{**fields, "path_points": PATH})
             result = safety_filter.solve(situation, situation.to_physical(np.array([0.2, -0.15])))
             env.step(situation.to_normalized(result.action))
-            largest = max(largest, float(np.abs(project_on_polyline(situation.ego_circle_centers(), PATH)[1]).max()))
+            largest = max(largest, float(np.abs(Polyline(PATH).project(situation.ego_circle_centers())[1]).max()))
         offsets[constraints] = largest
     assert offsets["path"] <= settings.corridor_half_width + 0.05
     assert offsets["paper"] > 3.0

@@ -6,7 +6,7 @@ import pytest
 from highway_env.vehicle.objects import Obstacle
 
 from sb3_usdc.envs import ENV_ID, register_envs
-from sb3_usdc.envs.junction import JunctionMap, travel_time
+from sb3_usdc.envs.junction import JunctionMap
 from sb3_usdc.envs.road import make_network, route_for
 from sb3_usdc.envs.traffic import JunctionIDMVehicle, idm_acceleration, zone_conflict
 from sb3_usdc.experts import LaneFollower, RuleBasedExpert
@@ -31,22 +31,14 @@ def run(env: gym.Env, driver, seed: int) -> dict:
     return info
 
 
-def test_travel_time_by_hand():
-    # from rest at 2 m/s^2 up to 10 m/s: 25 m of ramp in 5 s, then cruising
-    np.testing.assert_allclose(travel_time([0.0, 4.0, 25.0, 45.0], 0.0, 2.0, 10.0), [0.0, 2.0, 5.0, 7.0])
-    assert travel_time(10.0, 10.0, 2.0, 10.0) == pytest.approx(1.0)  # already at the top speed
-    assert travel_time(-3.0, 5.0, 2.0, 10.0) == 0.0
-    assert travel_time(12.0, 12.0, 2.0, 10.0) == pytest.approx(1.0)  # faster than max_speed: keeps its speed
-
-
 def test_route_projection_matches_every_path(junction):
     points = np.random.default_rng(0).uniform(-40.0, 40.0, (64, 2))
     arcs, distances = junction.project_all(points)
     for row, key in enumerate(junction.keys):
         path = junction.paths[key]
-        arc, distance = path.project(points)
+        arc, offset, _ = path.project(points)
         np.testing.assert_allclose(arcs[row], arc)
-        np.testing.assert_allclose(distances[row], distance)
+        np.testing.assert_allclose(distances[row], np.abs(offset))
         # a point on the path projects onto itself
         on_path = path.point_at(np.array([10.0, path.box_entry + 3.0, path.length - 5.0]))
         np.testing.assert_allclose(path.project(on_path)[0], [10.0, path.box_entry + 3.0, path.length - 5.0], atol=1e-6)

@@ -42,6 +42,7 @@ from sb3_usdc.envs.road import (
 )
 from sb3_usdc.envs.traffic import CIRCLE_OFFSETS, CIRCLE_RADIUS, JunctionIDMVehicle, JunctionTraffic
 from sb3_usdc.envs.vehicles import DynamicBicycleVehicle, IntersectionIDMVehicle, KinematicBicycleVehicle
+from sb3_usdc.geometry import Polyline, to_physical
 from sb3_usdc.safety.scene import Scene
 
 TASK_CHOICES = (*TURNS, "random")
@@ -75,9 +76,9 @@ POLYLINE_STEP = 0.5  # sampling of the reference lines (m)
 PREDICTION_TIMES = tuple(0.25 * k for k in range(25))  # obstacle predictions of scene(): 0 to 6 s (s)
 
 
-class ReferenceLine:
+class ReferenceLine(Polyline):
     """
-    A reference line (lane centres along one route), sampled as a polyline, with projection and look-ahead queries.
+    A reference line (lane centres along one route) sampled every :data:`POLYLINE_STEP` as a polyline.
 
     :param network: the road network
     :param route: lane indices of the route
@@ -91,35 +92,8 @@ class ReferenceLine:
             s = np.arange(0.0 if k == 0 else POLYLINE_STEP, lane.length, POLYLINE_STEP)
             s = np.append(s, lane.length)
             points.extend(lane.position(si, 0.0) for si in s)
-        self.points = np.array(points)
-        segments = np.diff(self.points, axis=0)
-        self.segment_lengths = np.linalg.norm(segments, axis=1)
-        self.segment_headings = np.arctan2(segments[:, 1], segments[:, 0])
-        self.arc = np.concatenate(([0.0], np.cumsum(self.segment_lengths)))
+        super().__init__(np.array(points))
         self.goal = goal
-
-    def project(self, position: np.ndarray) -> tuple[np.ndarray, float, float]:
-        """
-        Closest point of the polyline to ``position``.
-
-        :return: the point, its arc length (m) and the heading of its segment (rad)
-        """
-        nearest = int(np.argmin(np.sum((self.points - position) ** 2, axis=1)))
-        best = None
-        for k in (nearest - 1, nearest):
-            if 0 <= k < len(self.segment_lengths):
-                segment = self.points[k + 1] - self.points[k]
-                t = np.clip(np.dot(position - self.points[k], segment) / self.segment_lengths[k] ** 2, 0.0, 1.0)
-                point = self.points[k] + t * segment
-                distance = np.linalg.norm(position - point)
-                if best is None or distance < best[0]:
-                    best = (distance, point, self.arc[k] + t * self.segment_lengths[k], self.segment_headings[k])
-        return best[1], best[2], best[3]
-
-    def points_at(self, arc: np.ndarray) -> np.ndarray:
-        """Points at the given arc lengths (clamped to the line), shape (len(arc), 2)."""
-        arc = np.clip(arc, 0.0, self.arc[-1])
-        return np.stack([np.interp(arc, self.arc, self.points[:, 0]), np.interp(arc, self.arc, self.points[:, 1])], axis=1)
 
 
 class IntersectionObservation(ObservationType):
@@ -200,7 +174,7 @@ class IntersectionObservation(ObservationType):
         vehicles[:k, 3:5] = self._to_frame(rel_velocities) / SPEED_SCALE
         vehicles[:k, 5] = utils.wrap_to_pi(headings - env.frame_heading) / np.pi
         line = m["line"]
-        waypoints = line.points_at(m["arc"] + env.config["waypoint_spacing"] * np.arange(1, layout.n_waypoints + 1))
+        waypoints = line.point_at(m["arc"] + env.config["waypoint_spacing"] * np.arange(1, layout.n_waypoints + 1))
         waypoints = self._to_frame(waypoints - ego.position) / RELATIVE_SCALE
         task = np.array([float(env.task == turn) for turn in TURNS])
         obs = np.concatenate([ego_features, vehicles.ravel(), waypoints.ravel(), task, env.previous_action])
@@ -242,8 +216,7 @@ class IntersectionAction(ActionType):
         if not np.all(np.isfinite(action)):
             raise ValueError(f"invalid action {action!r}: [a_lon, delta_f] must be finite (got NaN or infinity)")
         self.last_action = np.clip(action, -1.0, 1.0)
-        low, high = self.env.action_low, self.env.action_high
-        physical = low + 0.5 * (self.last_action + 1.0) * (high - low)
+        physical = to_physical(self.last_action, self.env.action_low, self.env.action_high)
         self.controlled_vehicle.act({"acceleration": float(physical[0]), "steering": float(physical[1])})
 
 
@@ -669,7 +642,8 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
         errors, projections = [], []
         yaw_rate = ego.yaw_rate
         for line in self.reference_lines:
-            point, arc, heading = line.project(ego.position)
+            arc, _, tangent = line.project(ego.position)
+            point, heading = line.point_at(arc), np.arctan2(tangent[1], tangent[0])
             error = np.array(
                 [
                     (point[0] - ego.position[0]) / self.config["reward_position_scale"],

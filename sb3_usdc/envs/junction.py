@@ -12,6 +12,7 @@ from highway_env.road.lane import CircularLane
 from highway_env.road.road import LaneIndex, RoadNetwork
 
 from sb3_usdc.envs.road import TURNS, route_for
+from sb3_usdc.geometry import Polyline, PolylineSet
 
 ARC_SAMPLING = 1.0
 """Sampling of circular lanes in the route polylines (m): a chord error below 2 cm on the 8 m right-turn radius."""
@@ -24,57 +25,9 @@ EXIT_MARGIN = 0.0
 RouteKey = tuple[LaneIndex, ...]
 
 
-def travel_time(distance: np.ndarray | float, speed: float, acceleration: float, max_speed: float) -> np.ndarray:
+class RoutePath(Polyline):
     """
-    Time to cover ``distance`` from ``speed`` accelerating at ``acceleration`` up to ``max(max_speed, speed)``.
-
-    :param distance: distance(s) to cover (m); zero or negative distances take no time
-    :param speed: current speed (m/s, >= 0)
-    :param acceleration: acceleration until the top speed (m/s^2, > 0)
-    :param max_speed: top speed (m/s)
-    :return: the time(s) (s), shape of ``distance``
-    """
-    distance = np.maximum(np.asarray(distance, dtype=float), 0.0)
-    speed = max(float(speed), 0.0)
-    top = max(float(max_speed), speed, 1e-6)
-    ramp = (top**2 - speed**2) / (2.0 * acceleration)
-    accelerating = (np.sqrt(speed**2 + 2.0 * acceleration * np.minimum(distance, ramp)) - speed) / acceleration
-    return accelerating + np.maximum(distance - ramp, 0.0) / top
-
-
-def project_on_segments(
-    points: np.ndarray, starts: np.ndarray, tangents: np.ndarray, lengths: np.ndarray, arcs: np.ndarray, firsts: list[int]
-) -> tuple[np.ndarray, np.ndarray]:
-    """
-    Project points on one or several polylines stored as consecutive segments.
-
-    :param points: world positions, shape (K, 2)
-    :param starts: segment start points, shape (S, 2)
-    :param tangents: unit segment directions, shape (S, 2)
-    :param lengths: segment lengths, shape (S,)
-    :param arcs: arc length of each segment start along its polyline, shape (S,)
-    :param firsts: index of the first segment of each polyline (increasing); the first and last segment of each
-        polyline extend beyond its ends
-    :return: arc lengths and unsigned distances of the closest points, shapes (P, K) for P polylines
-    """
-    lasts = [*(first - 1 for first in firsts[1:]), len(lengths) - 1]
-    low, high = np.zeros(len(lengths)), lengths.copy()
-    low[firsts], high[lasts] = -np.inf, np.inf
-    delta = points[:, None, :] - starts[None]
-    t = np.clip(delta[..., 0] * tangents[:, 0] + delta[..., 1] * tangents[:, 1], low, high)
-    distances = np.hypot(delta[..., 0] - t * tangents[:, 0], delta[..., 1] - t * tangents[:, 1])
-    rows = np.arange(len(points))
-    out_arcs, out_distances = np.empty((len(firsts), len(points))), np.empty((len(firsts), len(points)))
-    for p, (first, last) in enumerate(zip(firsts, lasts, strict=True)):
-        nearest = first + np.argmin(distances[:, first : last + 1], axis=1)
-        out_arcs[p] = arcs[nearest] + t[rows, nearest]
-        out_distances[p] = distances[rows, nearest]
-    return out_arcs, out_distances
-
-
-class RoutePath:
-    """
-    The centre line of one route (incoming lane, box lane, exit lane) as a polyline with vectorised queries.
+    The centre line of one route (incoming lane, box lane, exit lane) as a :class:`~sb3_usdc.geometry.Polyline`.
 
     Arc lengths start at the outer end of the incoming lane: the box entry (stop line) is at :attr:`box_entry`, the
     box exit at :attr:`box_exit`.
@@ -92,37 +45,11 @@ class RoutePath:
             s = np.linspace(0.0, lane.length, count + 1)
             points.extend(lane.position(si, 0.0) for si in (s if k == 0 else s[1:]))
             lengths.append(lane.length)
+        super().__init__(np.array(points))
         self.route = tuple(route)
-        self.points = np.array(points)
-        self.starts = self.points[:-1]
-        self.vectors = np.diff(self.points, axis=0)
-        self.lengths = np.linalg.norm(self.vectors, axis=1)
-        self.tangents = self.vectors / self.lengths[:, None]
-        self.arcs = np.concatenate(([0.0], np.cumsum(self.lengths)))
-        self.length = float(self.arcs[-1])
         self.box_entry = float(lengths[0])
         self.box_exit = float(lengths[0] + lengths[1])
         self.priority = int(network.get_lane(route[1]).priority)
-
-    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """
-        Arc length and distance of the closest point of the path to each point (the end segments extend beyond).
-
-        :param points: world positions, shape (K, 2)
-        :return: arc lengths (m) and unsigned lateral distances (m), shapes (K,)
-        """
-        arcs, laterals = project_on_segments(points, self.starts, self.tangents, self.lengths, self.arcs[:-1], [0])
-        return arcs[0], laterals[0]
-
-    def tangent_at(self, arc: np.ndarray) -> np.ndarray:
-        """Unit tangents at the given arc lengths, shape (len(arc), 2)."""
-        segment = np.clip(np.searchsorted(self.arcs, arc, side="right") - 1, 0, len(self.lengths) - 1)
-        return self.tangents[segment]
-
-    def point_at(self, arc: np.ndarray) -> np.ndarray:
-        """Points at the given arc lengths (clamped to the path), shape (len(arc), 2)."""
-        arc = np.clip(np.asarray(arc, dtype=float), 0.0, self.length)
-        return np.stack([np.interp(arc, self.arcs, self.points[:, 0]), np.interp(arc, self.arcs, self.points[:, 1])], axis=1)
 
 
 class JunctionMap:
@@ -150,18 +77,15 @@ class JunctionMap:
             for key_b, path_b in self.paths.items():
                 if key_a[0] == key_b[0]:
                     continue
-                arc_b, lateral = path_b.project(samples)
-                inside = (lateral < CONFLICT_WIDTH) & (arc_b >= path_b.box_entry) & (arc_b <= path_b.box_exit + EXIT_MARGIN)
+                arc_b, offset, _ = path_b.project(samples)
+                inside = (
+                    (np.abs(offset) < CONFLICT_WIDTH) & (arc_b >= path_b.box_entry) & (arc_b <= path_b.box_exit + EXIT_MARGIN)
+                )
                 if inside.any():
                     self.zones[key_a, key_b] = (float(arcs[inside].min()), float(arcs[inside].max()))
         self.keys = list(self.paths)
         self.index = {key: p for p, key in enumerate(self.keys)}
-        paths = list(self.paths.values())
-        self._starts = np.concatenate([path.starts for path in paths])
-        self._tangents = np.concatenate([path.tangents for path in paths])
-        self._lengths = np.concatenate([path.lengths for path in paths])
-        self._arcs = np.concatenate([path.arcs[:-1] for path in paths])
-        self._firsts = list(np.cumsum([0] + [len(path.lengths) for path in paths[:-1]]))
+        self._all_paths = PolylineSet(list(self.paths.values()))
         self.incoming: dict[LaneIndex, list[RouteKey]] = {}
         for key in self.paths:
             self.incoming.setdefault(key[0], []).append(key)
@@ -173,7 +97,7 @@ class JunctionMap:
         :param points: world positions, shape (K, 2)
         :return: arc lengths and centre-line distances, shapes (len(keys), K)
         """
-        return project_on_segments(points, self._starts, self._tangents, self._lengths, self._arcs, self._firsts)
+        return self._all_paths.project(points)
 
     def zone(self, route_a: RouteKey, route_b: RouteKey) -> tuple[float, float] | None:
         """Conflict zone ``[enter, leave]`` (arc lengths of ``route_a``, m) of ``route_a`` with ``route_b``, or None."""

@@ -12,7 +12,7 @@ nearest thing ahead of it on its own route:
 * **Right of way**: a vehicle that has not entered the box and can still stop before it stops at its stop line while
   a foe with the right of way (higher priority of its box lane, equal priority and earlier, or a surrounding vehicle
   already committed) would occupy their conflict zone (``junction.JunctionMap``) within :data:`YIELD_MARGIN` of its
-  own occupancy, estimated with :func:`junction.travel_time` (:func:`zone_conflict`). Once in the box (or unable to
+  own occupancy, estimated with :func:`~sb3_usdc.geometry.travel_time` (:func:`zone_conflict`). Once in the box (or unable to
   stop) it is committed and keeps going.
 * **The ego** is an obstacle and a foe, never commanded: it is predicted in the box and treated as committed only
   while slow (:data:`UNEXPECTED_SPEED`), and drivers brake for it only :data:`REACTION_TIME` after it appears in
@@ -27,9 +27,10 @@ from __future__ import annotations
 import numpy as np
 from highway_env.vehicle.kinematics import Vehicle
 
-from sb3_usdc.envs.junction import JunctionMap, RoutePath, travel_time
+from sb3_usdc.envs.junction import JunctionMap, RoutePath
 from sb3_usdc.envs.road import SPEED_LIMIT
 from sb3_usdc.envs.vehicles import IntersectionIDMVehicle
+from sb3_usdc.geometry import travel_time
 
 CIRCLE_OFFSETS = np.array([-1.0, 0.0, 1.0]) * Vehicle.LENGTH / 3
 """Three equal circles covering a 5 m x 2 m vehicle (the smallest such), offsets from its centre along the heading (m)."""

@@ -52,6 +52,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sb3_usdc.geometry import Polyline, travel_time
 from sb3_usdc.safety.constraints import BarrierPairs, TTCBFRows
 from sb3_usdc.safety.scene import Scene
 
@@ -59,54 +60,6 @@ STRAIGHT_PATH_LENGTH = 200.0
 """Length of the straight path along the heading used when the scene has no path (m)."""
 TOP_SPEED = 15.0
 """Top speed of the ego in the earliest-arrival time (m/s; the environment clips its speed there)."""
-
-
-def travel_time(distance: np.ndarray, speed: float | np.ndarray, acceleration: float, top_speed: float) -> np.ndarray:
-    """
-    Time to cover ``distance`` from ``speed`` accelerating at ``acceleration`` up to ``max(top_speed, speed)``.
-
-    :param distance: distances (m); negative ones take no time
-    :param speed: current speed (m/s), a scalar or one per distance
-    :param acceleration: acceleration until the top speed (m/s^2, > 0)
-    :param top_speed: top speed (m/s)
-    :return: the times (s), shape of ``distance``
-    """
-    distance = np.maximum(distance, 0.0)
-    speed = np.maximum(speed, 0.0)
-    top = np.maximum(np.maximum(top_speed, speed), 1e-6)
-    ramp = (top**2 - speed**2) / (2.0 * acceleration)
-    accelerating = (np.sqrt(speed**2 + 2.0 * acceleration * np.minimum(distance, ramp)) - speed) / acceleration
-    return accelerating + np.maximum(distance - ramp, 0.0) / top
-
-
-def project_on_polyline(points: np.ndarray, polyline: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """
-    Closest points of a polyline (its first and last segments extended beyond its ends).
-
-    :param points: positions, shape (..., 2)
-    :param polyline: vertices, shape (P, 2), P >= 2
-    :return: arc lengths from the first vertex, signed distances (positive to the left of the tangent,
-        ``t x (point - foot) > 0``) and unit tangents there, shapes (...), (...), (..., 2)
-    """
-    vectors = np.diff(polyline, axis=0)
-    lengths = np.maximum(np.hypot(vectors[:, 0], vectors[:, 1]), 1e-12)
-    tx, ty = vectors[:, 0] / lengths, vectors[:, 1] / lengths
-    low, high = np.zeros(len(lengths)), lengths.copy()
-    low[0], high[-1] = -np.inf, np.inf
-    flat = points.reshape(-1, 2)
-    # (points, segments) in separate x and y arrays: several times faster than (points, segments, 2) with einsum
-    dx = flat[:, 0:1] - polyline[None, :-1, 0]
-    dy = flat[:, 1:2] - polyline[None, :-1, 1]
-    t = np.clip(dx * tx + dy * ty, low, high)
-    ex, ey = dx - t * tx, dy - t * ty
-    nearest = np.argmin(ex * ex + ey * ey, axis=1)
-    rows = np.arange(len(flat))
-    ex, ey, t = ex[rows, nearest], ey[rows, nearest], t[rows, nearest]
-    near_tx, near_ty = tx[nearest], ty[nearest]
-    arcs = np.concatenate(([0.0], np.cumsum(lengths)[:-1]))[nearest] + t
-    signed = np.where(near_tx * ey - near_ty * ex < 0.0, -1.0, 1.0) * np.hypot(ex, ey)
-    shape = points.shape[:-1]
-    return arcs.reshape(shape), signed.reshape(shape), np.stack([near_tx, near_ty], axis=-1).reshape(*shape, 2)
 
 
 @dataclass(frozen=True)
@@ -184,7 +137,7 @@ class PathRows:
                 np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0, dtype=bool), np.zeros((0, 2))
             )
         centres = scene.ego_circle_centers()
-        _, offsets, tangents = project_on_polyline(centres, scene.path_points)
+        _, offsets, tangents = Polyline(scene.path_points).project(centres)
         left = np.stack([-tangents[:, 1], tangents[:, 0]], axis=1)  # unit normal to the left of the path
         feet = centres - offsets[:, None] * left
         reach = self.corridor_half_width + scene.ego_radius
@@ -224,7 +177,8 @@ class PathRows:
             path = np.array([x, y]) + np.array([0.0, STRAIGHT_PATH_LENGTH])[:, None] * heading
         if len(scene.obstacle_centers) == 0:
             return empty
-        ego_arc, ego_offset, _ = project_on_polyline(np.array([x, y]), path)
+        path = Polyline(path)
+        ego_arc, ego_offset, _ = path.project(np.array([x, y]))
         front = ego_arc + scene.ego_circle_offsets.max()
         back = ego_arc + scene.ego_circle_offsets.min()
         if len(scene.prediction_times):
@@ -234,7 +188,7 @@ class PathRows:
             taus = np.arange(0.0, self.horizon + 0.5 * self.time_step, self.time_step)
             predicted = scene.obstacle_centers[None] + taus[:, None, None] * scene.obstacle_velocities[None]
             owners = np.arange(len(scene.obstacle_centers))
-        arcs, laterals, tangents = project_on_polyline(predicted, path)  # (T, M): one column per predicted trajectory
+        arcs, laterals, tangents = path.project(predicted)  # (T, M): one column per predicted trajectory
         reach = scene.ego_radius + scene.obstacle_radii[owners]  # R_j
         occupied = (np.abs(laterals - ego_offset) < reach) & (arcs > front)
         used = occupied.any(axis=0)

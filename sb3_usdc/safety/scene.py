@@ -33,6 +33,8 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from sb3_usdc.geometry import to_normalized, to_physical
+
 MAX_MAGNITUDE = 1e9
 """Largest magnitude of any entry of a :class:`Scene` (SI units): the rows multiply up to four such numbers, which
 stays far from float64's overflow (1e308); a million kilometres, velocities and times alike are far below it."""
@@ -189,10 +191,8 @@ class Scene:
 
     def to_physical(self, action: np.ndarray) -> np.ndarray:
         """Map a normalised action in ``[-1, 1]^2`` to ``[a_lon, delta_f]``."""
-        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
-        return self.action_low + 0.5 * (action + 1.0) * (self.action_high - self.action_low)
+        return to_physical(action, self.action_low, self.action_high)
 
     def to_normalized(self, physical: np.ndarray) -> np.ndarray:
         """Map ``[a_lon, delta_f]`` back to ``[-1, 1]^2`` (inverse of :meth:`to_physical`)."""
-        physical = np.asarray(physical, dtype=np.float64)
-        return 2.0 * (physical - self.action_low) / (self.action_high - self.action_low) - 1.0
+        return to_normalized(physical, self.action_low, self.action_high)
