@@ -38,8 +38,8 @@ from filter_speed import (  # benchmarks/ is on sys.path when run as a script
 
 from sb3_usdc.safety import SafetyFilter
 from sb3_usdc.safety.cvxpy_backend import CvxpyQP
-from sb3_usdc.safety.scene import Scene
 from sb3_usdc.safety.synthetic import random_scenes
+from sb3_usdc.scene import Scene
 
 
 def compare(

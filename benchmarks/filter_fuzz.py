@@ -41,8 +41,8 @@ import torch
 from sb3_usdc.envs import ENV_ID, register_envs
 from sb3_usdc.experts import LaneFollower, RuleBasedExpert
 from sb3_usdc.safety.filter import LEAST_VIOLATION_SPEED, FilterResult, LinearRows, SafetyFilter
-from sb3_usdc.safety.scene import Scene
 from sb3_usdc.safety.synthetic import random_scenes
+from sb3_usdc.scene import Scene
 
 DRIVERS = ("random", "follower", "expert")
 FREQUENCIES = (5, 10)

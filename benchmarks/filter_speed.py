@@ -47,9 +47,9 @@ from sb3_usdc.common.uncertainty import (
 )
 from sb3_usdc.safety import HOCBFSafetyFilter, SafetyFilter
 from sb3_usdc.safety.constraints import linearize_rows, normalize_rows, select_pairs
-from sb3_usdc.safety.scene import Scene
 from sb3_usdc.safety.synthetic import random_scenes
 from sb3_usdc.safety.wrapper import one_torch_thread
+from sb3_usdc.scene import Scene
 
 # (label, wrapper mode or None for the bare env, back-end, estimator class); "usdc" adds the critic calls of an
 # (untrained) USDC model

@@ -30,8 +30,8 @@ from filter_speed import binding_problem, env_scenes
 from sb3_usdc.safety import SafetyFilter
 from sb3_usdc.safety.constraints import select_pairs
 from sb3_usdc.safety.qp import FEASIBILITY_TOL, ExactQP, QPSolution
-from sb3_usdc.safety.scene import Scene
 from sb3_usdc.safety.synthetic import random_scenes
+from sb3_usdc.scene import Scene
 
 Problem = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 

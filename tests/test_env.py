@@ -13,11 +13,13 @@ from highway_env.vehicle.kinematics import Vehicle
 from stable_baselines3.common.env_checker import check_env
 
 from sb3_usdc.envs import ENV_ID, ObservationLayout, UnsignalizedIntersectionEnv, fast_paths, register_envs
-from sb3_usdc.envs.intersection import CIRCLE_RADIUS, IntersectionAction, IntersectionObservation
-from sb3_usdc.envs.road import DrivableArea, FastRoadNetwork, IntersectionRoad, make_network, route_for
-from sb3_usdc.envs.traffic import JunctionIDMVehicle
+from sb3_usdc.envs.action import IntersectionAction
+from sb3_usdc.envs.fast_paths import FastRoadNetwork
+from sb3_usdc.envs.observation import IntersectionObservation
+from sb3_usdc.envs.road import DrivableArea, IntersectionRoad, make_network, route_for
+from sb3_usdc.envs.traffic import CIRCLE_RADIUS, JunctionIDMVehicle
 from sb3_usdc.envs.vehicles import IntersectionIDMVehicle
-from sb3_usdc.safety.scene import Scene
+from sb3_usdc.scene import Scene
 
 register_envs()
 
@@ -161,11 +163,7 @@ def test_non_finite_action_raises(bad):
     assert env.vehicle.speed == speed and np.isfinite(env.step(np.array([0.2, 0.0]))[0]).all()
 
 
-def test_fast_paths_module_and_reexports():
-    from sb3_usdc.envs import road, vehicles
-
-    assert road.FastRoadNetwork is fast_paths.FastRoadNetwork and road.FastIntersectionRoad is fast_paths.FastIntersectionRoad
-    assert vehicles.FastIntersectionIDMVehicle is fast_paths.FastIntersectionIDMVehicle
+def test_fast_paths_run_in_this_suite():
     assert importlib.metadata.version("highway-env") in fast_paths.MIRRORED_VERSIONS  # the fast paths run in this suite
     env = make_env()
     assert env.use_fast_paths and isinstance(env.road, fast_paths.FastIntersectionRoad)
@@ -329,7 +327,7 @@ def test_destination_reward_weight(weight):
     env = make_env(destination_reward_weight=weight)
     env.reset(seed=6)
     _, _, _, _, info = env.step(np.array([0.0, 0.0]))
-    d_des = env.unwrapped._measurements["remaining"] / env.unwrapped._initial_remaining
+    d_des = env.unwrapped.measurements.remaining / env.unwrapped.initial_remaining
     assert 0.9 < d_des <= 1.0
     assert info["rewards"]["destination"] == pytest.approx(-weight * d_des**2)
 

@@ -18,8 +18,8 @@ from sb3_usdc.common.checkpoint import ResumableCheckpointCallback, load_checkpo
 from sb3_usdc.common.uncertainty import UncertaintyEstimate, all_finite
 from sb3_usdc.safety import HOCBFSafetyFilter, SafetyFilter, SafetyFilterCallback, attach_model
 from sb3_usdc.safety.callbacks import check_filter_estimators, filters_without_estimator
-from sb3_usdc.safety.scene import MAX_MAGNITUDE, Scene
 from sb3_usdc.safety.synthetic import SyntheticSceneEnv
+from sb3_usdc.scene import MAX_MAGNITUDE, Scene
 
 THROTTLE = np.array([1.0, 0.0], dtype=np.float32)
 TINY = dict(

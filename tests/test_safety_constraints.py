@@ -15,7 +15,7 @@ from sb3_usdc.safety.constraints import (
     ttcbf_rows,
     ttcbf_values,
 )
-from sb3_usdc.safety.scene import Scene
+from sb3_usdc.scene import Scene
 
 WHEELBASE = 2.5
 

@@ -6,8 +6,8 @@ import pytest
 from sb3_usdc.geometry import Polyline
 from sb3_usdc.safety.filter import SafetyFilter, uncertainty_margin
 from sb3_usdc.safety.path_rows import PathRows
-from sb3_usdc.safety.scene import Scene
 from sb3_usdc.safety.synthetic import SyntheticSceneEnv
+from sb3_usdc.scene import Scene
 from tests.test_safety_closed_loop import rollout
 
 # the ego drives along +x; arc lengths start at x = -50 m: the box entry (stop line, arc 70 m) is 20 m ahead of the rear axle

@@ -11,8 +11,8 @@ from sb3_usdc.safety.constraints import TTCBFRows, normalize_rows, row_violation
 from sb3_usdc.safety.cvxpy_backend import CvxpyQP
 from sb3_usdc.safety.filter import LadderProblem, LinearRows, SafetyFilter, SolveLog, StageOutcome
 from sb3_usdc.safety.qp import FEASIBILITY_TOL, ExactQP, ExactSoftQP, QPSolution, make_backend
-from sb3_usdc.safety.scene import Scene
 from sb3_usdc.safety.synthetic import random_scenes
+from sb3_usdc.scene import Scene
 
 LOW = np.array([-5.0, -1.0])
 HIGH = np.array([3.0, 1.0])

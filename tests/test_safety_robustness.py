@@ -7,9 +7,9 @@ import pytest
 
 from sb3_usdc.safety import HOCBFSafetyFilter, SafetyFilter
 from sb3_usdc.safety.constraints import row_violation, select_pairs, ttcbf_rows
-from sb3_usdc.safety.scene import Scene
 from sb3_usdc.safety.synthetic import SyntheticSceneEnv
 from sb3_usdc.safety.wrapper import EXECUTED, SafetyReport
+from sb3_usdc.scene import Scene
 
 VALID = dict(
     ego_state=np.array([0.0, 0.0, 8.0, 0.0]),

@@ -9,16 +9,14 @@ from __future__ import annotations
 import difflib
 
 import numpy as np
-import pandas as pd
-from gymnasium import spaces
 from highway_env import utils
 from highway_env.envs.common.abstract import AbstractEnv
-from highway_env.envs.common.action import Action, ActionType
-from highway_env.envs.common.observation import ObservationType
+from highway_env.envs.common.action import Action
 from highway_env.road.road import RoadNetwork
 from highway_env.vehicle.graphics import VehicleGraphics
 from highway_env.vehicle.kinematics import Vehicle
 
+from sb3_usdc.envs.action import IntersectionAction
 from sb3_usdc.envs.fast_paths import (
     FastIntersectionIDMVehicle,
     FastIntersectionRoad,
@@ -26,26 +24,17 @@ from sb3_usdc.envs.fast_paths import (
     FastRoadNetwork,
     fast_paths_available,
 )
-from sb3_usdc.envs.junction import JunctionMap
-from sb3_usdc.envs.layout import ObservationLayout
-from sb3_usdc.envs.road import (
-    ARM_LENGTH,
-    BOX_HALF_SIZE,
-    LANE_WIDTH,
-    TURNS,
-    DrivableArea,
-    IntersectionRoad,
-    exit_arm,
-    make_network,
-    rotation,
-    route_for,
-)
-from sb3_usdc.envs.traffic import CIRCLE_OFFSETS, CIRCLE_RADIUS, JunctionIDMVehicle, JunctionTraffic
-from sb3_usdc.envs.vehicles import DynamicBicycleVehicle, IntersectionIDMVehicle, KinematicBicycleVehicle
-from sb3_usdc.geometry import Polyline, to_physical
-from sb3_usdc.safety.scene import Scene
+from sb3_usdc.envs.junction import JunctionMap, ReferenceLine
+from sb3_usdc.envs.layout import TASKS, ObservationLayout
+from sb3_usdc.envs.measurements import Measurements, measure
+from sb3_usdc.envs.observation import IntersectionObservation
+from sb3_usdc.envs.road import ARM_LENGTH, DrivableArea, IntersectionRoad, exit_arm, make_network, route_for
+from sb3_usdc.envs.scene_builder import build_scene
+from sb3_usdc.envs.traffic import JunctionIDMVehicle, JunctionTraffic
+from sb3_usdc.envs.vehicles import EGO_DYNAMICS, IntersectionIDMVehicle
+from sb3_usdc.scene import Scene
 
-TASK_CHOICES = (*TURNS, "random")
+TASK_CHOICES = (*TASKS, "random")
 TRAFFIC_MODELS = ("junction", "highway-env")
 REWARD_PRESETS = {
     # E32-E33 as printed: -50 for a collision, +50 for an arrival, -d_des^2 (normalised d_des)
@@ -54,170 +43,11 @@ REWARD_PRESETS = {
     # negative at 5 and 10 Hz, waiting below zero and above a collision, an expert's success about +230 at 10 Hz
     "calibrated": {"collision_reward": -250.0, "arrived_reward": 100.0, "destination_reward_weight": 1.0},
 }
-EGO_DYNAMICS = {"kinematic": KinematicBicycleVehicle, "dynamic": DynamicBicycleVehicle}
-
-# Observation normalisation scales (docs/environment.md, "Observation")
-POSITION_SCALE = 100.0  # ego x, y (m)
-RELATIVE_SCALE = 50.0  # vehicle and waypoint dx, dy (m)
-SPEED_SCALE = 10.0  # all velocities (m/s)
-YAW_RATE_SCALE = 2.0  # ego yaw rate (rad/s)
-D_VEH_SCALE = 20.0  # d_veh is capped at this distance (m)
-D_ROAD_SCALE = 10.0  # d_road is capped at this distance (m)
-OBS_BOUND = 2.0  # every feature is clipped to [-OBS_BOUND, OBS_BOUND]
-
-# Reward E33 weights of the paper, on the error [x, y, v_x, v_y, phi, omega] and on the normalised action
-Q_WEIGHTS = np.array([400.0, 400.0, 30.0, 30.0, 2.0, 0.5])
+# Reward E33 weights of the paper on the normalised action and its change
 R_U_WEIGHTS = np.array([0.05, 0.02])
 R_DELTA_WEIGHTS = np.array([0.2, 0.3])
 
-
 EGO_ARM = 0
-POLYLINE_STEP = 0.5  # sampling of the reference lines (m)
-PREDICTION_TIMES = tuple(0.25 * k for k in range(25))  # obstacle predictions of scene(): 0 to 6 s (s)
-
-
-class ReferenceLine(Polyline):
-    """
-    A reference line (lane centres along one route) sampled every :data:`POLYLINE_STEP` as a polyline.
-
-    :param network: the road network
-    :param route: lane indices of the route
-    :param goal: arc length of the arrival point along the line (m)
-    """
-
-    def __init__(self, network: RoadNetwork, route: list[tuple[str, str, int]], goal: float) -> None:
-        points = []
-        for k, index in enumerate(route):
-            lane = network.get_lane(index)
-            s = np.arange(0.0 if k == 0 else POLYLINE_STEP, lane.length, POLYLINE_STEP)
-            s = np.append(s, lane.length)
-            points.extend(lane.position(si, 0.0) for si in s)
-        super().__init__(np.array(points))
-        self.goal = goal
-
-
-class IntersectionObservation(ObservationType):
-    """
-    The flat normalised observation of paper section IV-B-1 (``docs/environment.md``, "Observation").
-
-    Ego features, the closest surrounding vehicles, waypoints of the reference line, the task one-hot and the
-    previous action, in the observation frame F (x along the ego's approach direction), clipped to
-    ``[-OBS_BOUND, OBS_BOUND]``; blocks as in ``layout``.
-
-    :param env: the intersection environment, whose measurements of the current state it reads
-    :param layout: sizes of the vehicle and waypoint blocks
-    """
-
-    def __init__(self, env: UnsignalizedIntersectionEnv, layout: ObservationLayout) -> None:
-        super().__init__(env)
-        self.layout = layout
-
-    def space(self) -> spaces.Box:
-        """Box of ``layout.size`` features in ``[-OBS_BOUND, OBS_BOUND]``, float32."""
-        return spaces.Box(-OBS_BOUND, OBS_BOUND, shape=(self.layout.size,), dtype=np.float32)
-
-    def _to_frame(self, vectors: np.ndarray) -> np.ndarray:
-        """Rotate world vectors (..., 2) into the observation frame F (x along the ego's approach direction)."""
-        return vectors @ self.env.frame_rotation.T
-
-    def _observed_vehicles(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Relative positions, relative velocities (world frame) and headings of the observed vehicles, closest first."""
-        env = self.env
-        ego = env.vehicle
-        others = env._measurements["others"]
-        n = env.config["n_vehicles"]
-        if not others:
-            return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
-        if env.use_fast_paths:
-            positions = np.array([v.position for v in others])
-            distances = np.linalg.norm(positions - ego.position, axis=1)
-            order = [i for i in np.argsort(distances, kind="stable") if distances[i] < env.config["perception_distance"]][:n]
-            chosen = [others[i] for i in order]
-            if not chosen:
-                return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
-            velocities = np.array([v.velocity for v in chosen])
-            return positions[order] - ego.position, velocities - ego.velocity, np.array([v.heading for v in chosen])
-        # Plain path: highway-env's observation route (per-vehicle dictionaries through pandas)
-        close = [v for v in others if np.linalg.norm(v.position - ego.position) < env.config["perception_distance"]]
-        close = sorted(close, key=lambda v: np.linalg.norm(v.position - ego.position))[:n]
-        if not close:
-            return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
-        df = pd.DataFrame.from_records([v.to_dict(ego) for v in close])[["x", "y", "vx", "vy", "heading"]]
-        values = df.values
-        return values[:, 0:2], values[:, 2:4], values[:, 4]
-
-    def observe(self) -> np.ndarray:
-        """The observation of the current state (the environment's measurements of it)."""
-        env = self.env
-        ego = env.vehicle
-        m = env._measurements
-        layout = self.layout
-        yaw_rate = ego.yaw_rate
-        ego_features = np.array(
-            [
-                1.0,
-                *(self._to_frame(ego.position) / POSITION_SCALE),
-                ego.speed / SPEED_SCALE,  # longitudinal velocity v_x of the centre (body frame)
-                ego.lateral_speed / SPEED_SCALE,  # lateral velocity v_y of the centre (body frame)
-                utils.wrap_to_pi(ego.heading - env.frame_heading) / np.pi,
-                yaw_rate / YAW_RATE_SCALE,
-                min(m["d_veh"], D_VEH_SCALE) / D_VEH_SCALE,
-                min(m["d_road"], D_ROAD_SCALE) / D_ROAD_SCALE,
-                m["remaining"] / env._initial_remaining,
-            ]
-        )
-        vehicles = np.zeros((layout.n_vehicles, 6))
-        rel_positions, rel_velocities, headings = self._observed_vehicles()
-        k = len(headings)
-        vehicles[:k, 0] = 1.0
-        vehicles[:k, 1:3] = self._to_frame(rel_positions) / RELATIVE_SCALE
-        vehicles[:k, 3:5] = self._to_frame(rel_velocities) / SPEED_SCALE
-        vehicles[:k, 5] = utils.wrap_to_pi(headings - env.frame_heading) / np.pi
-        line = m["line"]
-        waypoints = line.point_at(m["arc"] + env.config["waypoint_spacing"] * np.arange(1, layout.n_waypoints + 1))
-        waypoints = self._to_frame(waypoints - ego.position) / RELATIVE_SCALE
-        task = np.array([float(env.task == turn) for turn in TURNS])
-        obs = np.concatenate([ego_features, vehicles.ravel(), waypoints.ravel(), task, env.previous_action])
-        return np.clip(obs, -OBS_BOUND, OBS_BOUND).astype(np.float32)
-
-
-class IntersectionAction(ActionType):
-    """
-    Normalised continuous action ``[a_lon, delta_f]`` in ``[-1, 1]^2`` of the ego.
-
-    Clipped to the box, then mapped linearly to the physical ranges ``acceleration_range`` (m/s^2) and
-    ``steering_range`` (rad) of the environment (its ``action_low`` and ``action_high``).
-
-    :param env: the intersection environment
-    """
-
-    def __init__(self, env: UnsignalizedIntersectionEnv, **kwargs) -> None:
-        super().__init__(env, **kwargs)
-        self.last_action = np.zeros(2)
-        """The latest applied (clipped) normalised action."""
-
-    def space(self) -> spaces.Box:
-        """``[-1, 1]^2``, float32."""
-        return spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
-
-    @property
-    def vehicle_class(self) -> type[Vehicle]:
-        """Ego class of the configured ``ego_dynamics``."""
-        return EGO_DYNAMICS[self.env.config["ego_dynamics"]]
-
-    def act(self, action: Action) -> None:
-        """
-        Clip, map to physical units and apply the action to the controlled vehicle.
-
-        :param action: normalised ``[a_lon, delta_f]``
-        :raises ValueError: on a NaN or infinite component
-        """
-        action = np.asarray(action, dtype=np.float64).reshape(2)
-        if not np.all(np.isfinite(action)):
-            raise ValueError(f"invalid action {action!r}: [a_lon, delta_f] must be finite (got NaN or infinity)")
-        self.last_action = np.clip(action, -1.0, 1.0)
-        physical = to_physical(self.last_action, self.env.action_low, self.env.action_high)
-        self.controlled_vehicle.act({"acceleration": float(physical[0]), "steering": float(physical[1])})
 
 
 class UnsignalizedIntersectionEnv(AbstractEnv):
@@ -433,7 +263,7 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
             else None,
         )
         rng = self.np_random
-        self.task = TURNS[rng.integers(3)] if self.config["task"] == "random" else self.config["task"]
+        self.task = TASKS[rng.integers(3)] if self.config["task"] == "random" else self.config["task"]
         lane_id = {"left": 0, "right": 1}.get(self.task, int(rng.integers(2)))
         route = route_for(EGO_ARM, self.task, lane_id)
         ego_lane = self.road.network.get_lane(route[0])
@@ -468,8 +298,9 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
         self.controlled_vehicles = [ego]
         self.previous_action = np.zeros(2)
         self.road.enforce_road_rules()  # yielding decisions from the first frame on
-        self._measurements = self._measure()
-        self._initial_remaining = max(self._measurements["remaining"], 1.0)
+        self.measurements = self._measure()
+        self.initial_remaining = max(self.measurements.remaining, 1.0)
+        """Distance to the goal at reset (m, at least 1): the scale of ``d_des``."""
 
     def _spawn_vehicle(
         self,
@@ -491,7 +322,7 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
         """
         rng = self.np_random
         arm = int(rng.integers(4))
-        turn = TURNS[rng.integers(3)]
+        turn = TASKS[rng.integers(3)]
         lane_id = {"left": 0, "right": 1}.get(turn, int(rng.integers(2)))
         route = route_for(arm, turn, lane_id)
         longitudinal = rng.uniform(*longitudinal_range)
@@ -562,15 +393,15 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
         spawn_probability = 1.0 - (1.0 - self.config["spawn_probability"]) ** (5.0 / self.config["policy_frequency"])
         if self.np_random.uniform() < spawn_probability:
             self._spawn_vehicle((0.0, 10.0))
-        self._measurements = self._measure()
+        self.measurements = self._measure()
 
     def _is_crashed(self) -> bool:
         """Collision with a vehicle, or the ego rectangle off the drivable area."""
-        return bool(self.vehicle.crashed or not self._measurements["on_road"])
+        return bool(self.vehicle.crashed or not self.measurements.on_road)
 
     def _has_arrived(self) -> bool:
         """The ego reached the arrival zone of its exit arm without crashing."""
-        return bool(not self._is_crashed() and self._measurements["arrived"])
+        return bool(not self._is_crashed() and self.measurements.arrived)
 
     def _is_terminated(self) -> bool:
         """The episode ends on a crash (collision or off the road) or on arrival."""
@@ -592,7 +423,7 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
         arrived = self._has_arrived()
         return {
             "crashed": self._is_crashed(),
-            "offroad": not self._measurements["on_road"],
+            "offroad": not self.measurements.on_road,
             "arrived": arrived,
             "frozen": self._is_truncated(),
             "is_success": arrived,
@@ -602,77 +433,9 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
         }
 
     # ------------------------------------------------------------------ geometry shared by obs, reward and scene
-
-    def _circles(self, vehicles: list[Vehicle]) -> tuple[np.ndarray, np.ndarray]:
-        """Three circle centres per vehicle and their velocities over ground, shapes (len, 3, 2)."""
-        if not vehicles:
-            return np.zeros((0, 3, 2)), np.zeros((0, 3, 2))
-        centres, velocities = [], []
-        for v in vehicles:
-            direction = v.direction
-            normal = np.array([-direction[1], direction[0]])
-            if isinstance(v, tuple(EGO_DYNAMICS.values())):
-                centre_velocity, yaw_rate = v.velocity, v.yaw_rate
-            else:  # highway-env's kinematic model: the centre moves along heading + slip angle beta
-                beta = np.arctan(0.5 * np.tan(v.action["steering"]))
-                centre_velocity = v.speed * np.array([np.cos(v.heading + beta), np.sin(v.heading + beta)])
-                yaw_rate = v.speed * np.sin(beta) / (v.LENGTH / 2)
-            centres.append(v.position + CIRCLE_OFFSETS[:, None] * direction)
-            velocities.append(centre_velocity + (yaw_rate * CIRCLE_OFFSETS)[:, None] * normal)
-        return np.array(centres), np.array(velocities)
-
-    def _measure(self) -> dict:
-        """Distances, reference-line projections and termination geometry of the current state."""
-        ego = self.vehicle
-        others = [v for v in self.road.vehicles if v is not ego]
-        ego_circles = ego.position + CIRCLE_OFFSETS[:, None] * ego.direction
-        other_circles, other_velocities = self._circles(others)
-        if others:
-            gaps = np.linalg.norm(ego_circles[None, :, None] - other_circles[:, None, :], axis=-1) - 2 * CIRCLE_RADIUS
-            d_veh = float(gaps.min())
-        else:
-            d_veh = np.inf
-        boundary, boundary_distances = self.drivable_area.closest_points(ego_circles)
-        d_road = float(boundary_distances.min()) - CIRCLE_RADIUS
-        corners = ego.polygon()[:4]
-        on_road = bool(np.all(self.drivable_area.contains(corners)))
-        local = rotation(self.exit_arm).T @ ego.position
-        arrived = bool(local[1] >= BOX_HALF_SIZE + self.config["arrival_distance"] and -2 * LANE_WIDTH <= local[0] <= 0.0)
-
-        errors, projections = [], []
-        yaw_rate = ego.yaw_rate
-        for line in self.reference_lines:
-            arc, _, tangent = line.project(ego.position)
-            point, heading = line.point_at(arc), np.arctan2(tangent[1], tangent[0])
-            error = np.array(
-                [
-                    (point[0] - ego.position[0]) / self.config["reward_position_scale"],
-                    (point[1] - ego.position[1]) / self.config["reward_position_scale"],
-                    (self.config["reference_speed"] - ego.speed) / self.config["reward_speed_scale"],
-                    (0.0 - ego.lateral_speed) / self.config["reward_speed_scale"],
-                    utils.wrap_to_pi(heading - ego.heading),
-                    0.0 - yaw_rate,
-                ]
-            )
-            errors.append(float(error @ (Q_WEIGHTS * error)))
-            projections.append(arc)
-        best = int(np.argmin(errors))
-        line = self.reference_lines[best]
-        return {
-            "others": others,
-            "other_circles": other_circles,
-            "other_velocities": other_velocities,
-            "ego_circles": ego_circles,
-            "d_veh": d_veh,
-            "d_road": d_road,
-            "boundary": boundary.reshape(-1, 2)[boundary_distances.ravel() <= self.config["boundary_radius"]],
-            "on_road": on_road,
-            "arrived": arrived,
-            "r_ref": errors[best],
-            "line": line,
-            "arc": projections[best],
-            "remaining": max(line.goal - projections[best], 0.0),
-        }
+    def _measure(self) -> Measurements:
+        """The measurements of the current state (:func:`~sb3_usdc.envs.measurements.measure`)."""
+        return measure(self.vehicle, self.road.vehicles, self.drivable_area, self.reference_lines, self.exit_arm, self.config)
 
     # ------------------------------------------------------------------ reward (E32-E33)
 
@@ -690,23 +453,23 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
 
         :param action: the action of the step; the terms use it as applied (clipped), with its change since the last step
         """
-        m = self._measurements
+        m = self.measurements
         action = self.previous_action  # as applied this step (the next observation's "previous action")
         delta_u = self._action_change
         crashed, arrived = self._is_crashed(), self._has_arrived()
-        d_veh = m["d_veh"]
+        d_veh = m.d_veh
         if d_veh > 5.0:
             r_safe = 0.0
         elif d_veh > 0.5:
             r_safe = -(1.0 - d_veh / 5.0)
         else:
             r_safe = -3.0 * (1.0 - d_veh / 5.0)
-        d_des = m["remaining"] / self._initial_remaining
+        d_des = m.remaining / self.initial_remaining
         weights = self.reward_weights
         return {
             "collision": weights["collision_reward"] if crashed else 0.0,  # E32b
             "arrival": weights["arrived_reward"] if arrived else 0.0,  # E32c
-            "reference": 3.0 / (1.0 + m["r_ref"]),  # E33a-b
+            "reference": 3.0 / (1.0 + m.r_ref),  # E33a-b
             "action": -float(action @ (R_U_WEIGHTS * action) + delta_u @ (R_DELTA_WEIGHTS * delta_u)),  # E33c, r_act
             "destination": -weights["destination_reward_weight"] * d_des**2,  # E33c, r_des (weighted)
             "safety": r_safe,  # E33d
@@ -715,56 +478,13 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
     # ------------------------------------------------------------------ safety-filter view
 
     def scene(self) -> Scene:
-        """
-        Plain description of the current step for the safety filter (conventions in ``sb3_usdc/safety/scene.py``).
-
-        Obstacles: three circles (radius :data:`CIRCLE_RADIUS`) per surrounding vehicle within
-        ``perception_distance``, with the velocity over ground of each circle centre. Boundary points: for every kerb
-        element (8 straight kerbs, 4 corner arcs) its closest point to each ego circle centre, kept when within
-        ``boundary_radius``. Path: the centre line of the ego's route (``junction.RoutePath``) and the arc length of its
-        box entry (stop line), for the filter's path rows. Predictions at :data:`PREDICTION_TIMES`, at each vehicle's
-        current speed along the routes its lane allows (perception, not the vehicle's own route): before the box one
-        trajectory per manoeuvre of its lane (straight on and a turn), in the box and after it the one route its lane
-        is on (``prediction_owners`` names the circle of each trajectory).
-        """
-        ego = self.vehicle
-        path = self.junction.paths[ego.route_key]
-        m = self._measurements
-        near = [
-            i
-            for i, v in enumerate(m["others"])
-            if np.linalg.norm(v.position - ego.position) < self.config["perception_distance"]
-        ]
-        centres, velocities = m["other_circles"][near], m["other_velocities"][near]
-        times = np.asarray(PREDICTION_TIMES)
-        trajectories, owners = [], []
-        for k, i in enumerate(near):
-            vehicle = m["others"][i]
-            # every manoeuvre its lane allows before the box (straight on or turning), the one its lane tells after
-            routes = self.junction.incoming.get(vehicle.lane_index) or self.junction.possible_routes(vehicle.lane_index)[:1]
-            for key in routes:
-                route = self.junction.paths[key]
-                arc = route.project(vehicle.position[None])[0][0] + vehicle.speed * times
-                trajectories.append(route.point_at((arc[:, None] + CIRCLE_OFFSETS[None]).ravel()).reshape(-1, 3, 2))
-            if not routes:  # off every route: constant velocity
-                trajectories.append(centres[k][None] + times[:, None, None] * velocities[k][None])
-            owners.extend([3 * k + np.arange(3)] * max(len(routes), 1))
-        predictions = np.concatenate(trajectories, axis=1) if trajectories else np.zeros((len(times), 0, 2))
-        return Scene(
-            ego_state=np.array([*ego.rear_axle, ego.speed, ego.heading]),
-            wheelbase=ego.WHEELBASE,
-            ego_circle_offsets=ego.REAR_AXLE_OFFSET + CIRCLE_OFFSETS,
-            ego_radius=CIRCLE_RADIUS,
-            obstacle_centers=centres.reshape(-1, 2),
-            obstacle_radii=np.full(3 * len(near), CIRCLE_RADIUS),
-            obstacle_velocities=velocities.reshape(-1, 2),
-            boundary_points=np.unique(m["boundary"], axis=0),
-            action_low=self.action_low,
-            action_high=self.action_high,
-            dt=self.dt,
-            path_points=path.points,
-            path_box_entry=path.box_entry,
-            prediction_times=times,
-            obstacle_predictions=predictions,
-            prediction_owners=np.concatenate(owners) if owners else np.zeros(0, dtype=int),
+        """The safety filter's view of the current step (:func:`~sb3_usdc.envs.scene_builder.build_scene`)."""
+        return build_scene(
+            self.vehicle,
+            self.measurements,
+            self.junction,
+            self.config["perception_distance"],
+            self.action_low,
+            self.action_high,
+            self.dt,
         )

@@ -11,7 +11,8 @@ import numpy as np
 from highway_env.road.lane import CircularLane
 from highway_env.road.road import LaneIndex, RoadNetwork
 
-from sb3_usdc.envs.road import TURNS, route_for
+from sb3_usdc.envs.layout import TASKS
+from sb3_usdc.envs.road import route_for
 from sb3_usdc.geometry import Polyline, PolylineSet
 
 ARC_SAMPLING = 1.0
@@ -21,6 +22,9 @@ CONFLICT_WIDTH = 3.5
 vehicle occupies a zone from its front's entry to its rear's exit."""
 EXIT_MARGIN = 0.0
 """Conflict zones end at most this far into the exit lane (m): beyond it, merged routes are plain car following."""
+
+POLYLINE_STEP = 0.5
+"""Sampling of the reference lines (m)."""
 
 RouteKey = tuple[LaneIndex, ...]
 
@@ -52,6 +56,26 @@ class RoutePath(Polyline):
         self.priority = int(network.get_lane(route[1]).priority)
 
 
+class ReferenceLine(Polyline):
+    """
+    A reference line (lane centres along one route) sampled every :data:`POLYLINE_STEP` as a polyline.
+
+    :param network: the road network
+    :param route: lane indices of the route
+    :param goal: arc length of the arrival point along the line (m)
+    """
+
+    def __init__(self, network: RoadNetwork, route: list[LaneIndex], goal: float) -> None:
+        points = []
+        for k, index in enumerate(route):
+            lane = network.get_lane(index)
+            s = np.arange(0.0 if k == 0 else POLYLINE_STEP, lane.length, POLYLINE_STEP)
+            s = np.append(s, lane.length)
+            points.extend(lane.position(si, 0.0) for si in s)
+        super().__init__(np.array(points))
+        self.goal = goal
+
+
 class JunctionMap:
     """
     Every route through the intersection and the conflict zones between them.
@@ -66,7 +90,7 @@ class JunctionMap:
     def __init__(self, network: RoadNetwork) -> None:
         self.paths: dict[RouteKey, RoutePath] = {}
         for arm in range(4):
-            for turn in TURNS:
+            for turn in TASKS:
                 for lane_id in (0, 1) if turn == "straight" else ({"left": 0, "right": 1}[turn],):
                     route = tuple(route_for(arm, turn, lane_id))
                     self.paths[route] = RoutePath(network, route)

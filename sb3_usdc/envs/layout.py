@@ -21,6 +21,7 @@ EGO_FEATURES = ("presence", "x", "y", "vx", "vy", "heading", "yaw_rate", "d_veh"
 VEHICLE_FEATURES = ("presence", "dx", "dy", "dvx", "dvy", "heading")
 WAYPOINT_FEATURES = ("dx", "dy")
 TASKS = ("left", "straight", "right")
+"""The tasks (manoeuvres through the junction), in the order of the one-hot task block."""
 CONTROL_FEATURES = ("a_lon", "delta_f")
 
 

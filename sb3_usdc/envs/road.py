@@ -18,8 +18,6 @@ Geometry (world frame of highway-env, metres; arm ``c`` is arm 0 rotated by ``c 
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 from highway_env.road.lane import AbstractLane, CircularLane, LineType, StraightLane
 from highway_env.road.regulation import RegulatedRoad
@@ -36,9 +34,6 @@ SPEED_LIMIT = 10.0
 """Speed limit of every lane (m/s), the IDM target speed."""
 KERB_RADIUS = BOX_HALF_SIZE - 2 * LANE_WIDTH
 """Radius of the kerb arcs at the four box corners (m)."""
-
-TURNS = ("left", "straight", "right")
-"""Manoeuvres, in the order of the one-hot task block."""
 
 
 def rotation(arm: int) -> np.ndarray:
@@ -234,12 +229,3 @@ class IntersectionRoad(RegulatedRoad):
         return RegulatedRoad.is_conflict_possible(
             v1, v2, horizon=self.yield_horizon + self.PREDICTION_STEP, step=self.PREDICTION_STEP
         )
-
-
-def __getattr__(name: str) -> Any:
-    """Re-export the fast paths that lived here (``FastRoadNetwork``, ``FastIntersectionRoad``) from ``fast_paths.py``."""
-    if name in ("FastRoadNetwork", "FastIntersectionRoad"):
-        from sb3_usdc.envs import fast_paths
-
-        return getattr(fast_paths, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

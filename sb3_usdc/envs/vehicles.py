@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import copy
-from typing import Any
 
 import numpy as np
 from highway_env.vehicle.behavior import IDMVehicle
@@ -146,10 +145,5 @@ class DynamicBicycleVehicle(BicycleVehicle):
         return self.speed * self.direction + self.lateral_speed * normal
 
 
-def __getattr__(name: str) -> Any:
-    """Re-export ``FastIntersectionIDMVehicle``, which lived here, from ``fast_paths.py``."""
-    if name == "FastIntersectionIDMVehicle":
-        from sb3_usdc.envs.fast_paths import FastIntersectionIDMVehicle
-
-        return FastIntersectionIDMVehicle
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+EGO_DYNAMICS = {"kinematic": KinematicBicycleVehicle, "dynamic": DynamicBicycleVehicle}
+"""Ego models by ``ego_dynamics``: E23's kinematic bicycle, or highway-env's dynamic bicycle."""

@@ -4,8 +4,8 @@ from sb3_usdc.safety.callbacks import SafetyFilterCallback, attach_model, find_s
 from sb3_usdc.safety.cvxpy_backend import CvxpyQP
 from sb3_usdc.safety.filter import FilterResult, SafetyFilter, critic_vote, uncertainty_margin
 from sb3_usdc.safety.qp import ExactQP, ExactSoftQP
-from sb3_usdc.safety.scene import Scene
 from sb3_usdc.safety.wrapper import HOCBFSafetyFilter, SafetyReport
+from sb3_usdc.scene import Scene
 
 __all__ = [
     "CvxpyQP",

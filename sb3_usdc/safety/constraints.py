@@ -1,6 +1,6 @@
 """Distance barriers (E24), their derivatives along the kinematic bicycle (E23) and TTCBF rows (E25-E27).
 
-Everything here is a pure numpy function of a :class:`~sb3_usdc.safety.scene.Scene` (or of plain arrays) and is
+Everything here is a pure numpy function of a :class:`~sb3_usdc.scene.Scene` (or of plain arrays) and is
 vectorised over *pairs*: one pair is one ego circle (signed offset ``d`` along the heading from the E23 reference
 point) and one point ``p`` (an obstacle circle centre moving at velocity ``w``, or a static road-boundary point)
 with the combined radius ``R``, so ``h = |c - p|^2 - R^2`` with ``c = (x, y) + d * e(phi)`` (E24).
@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sb3_usdc.safety.scene import Scene
+from sb3_usdc.scene import Scene
 
 
 @dataclass(frozen=True)

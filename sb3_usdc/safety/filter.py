@@ -1,7 +1,7 @@
 """The HOCBF safety filter without gym: rows (E24-E27), uncertainty margin (E29-E30), QP (E28) and its ladder.
 
 The QP works in ``u = [a_lon, tan(delta_f)]`` (physical units); :class:`SafetyFilter` takes and returns physical
-``[a_lon, delta_f]`` like :class:`~sb3_usdc.safety.scene.Scene`'s bounds.
+``[a_lon, delta_f]`` like :class:`~sb3_usdc.scene.Scene`'s bounds.
 
 Infeasibility ladder (every returned ``u`` is re-checked against the rows of its stage; ``u_RL`` is never
 returned because a solve failed):
@@ -51,7 +51,7 @@ from sb3_usdc.safety.constraints import (
 from sb3_usdc.safety.cvxpy_backend import CvxpyQP
 from sb3_usdc.safety.path_rows import PathRows
 from sb3_usdc.safety.qp import BACKENDS, FEASIBILITY_TOL, ExactSoftQP, QPSolution, make_backend
-from sb3_usdc.safety.scene import Scene
+from sb3_usdc.scene import Scene
 
 CONSTRAINT_SETS = ("paper", "path")
 MARGIN_FORMS = ("multiplicative", "additive")
@@ -261,7 +261,7 @@ class SolveLog:
 
 class SafetyFilter:
     """
-    Uncertainty-embedded HOCBF safety filter (paper section III-B) on a :class:`~sb3_usdc.safety.scene.Scene`.
+    Uncertainty-embedded HOCBF safety filter (paper section III-B) on a :class:`~sb3_usdc.scene.Scene`.
 
     :param constraints: the obstacle rows: ``"path"`` (the default; ours, not in the paper: braking-feasibility
         barriers along the ego's path for the obstacles that will occupy it, :class:`~sb3_usdc.safety.path_rows.PathRows`)

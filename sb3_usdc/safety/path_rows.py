@@ -54,7 +54,7 @@ import numpy as np
 
 from sb3_usdc.geometry import Polyline, travel_time
 from sb3_usdc.safety.constraints import BarrierPairs, TTCBFRows
-from sb3_usdc.safety.scene import Scene
+from sb3_usdc.scene import Scene
 
 STRAIGHT_PATH_LENGTH = 200.0
 """Length of the straight path along the heading used when the scene has no path (m)."""

@@ -2,7 +2,7 @@
 
 The ego follows E23 exactly (forward Euler with the control-step ``dt``); surrounding vehicles are three circles
 each, moving at constant velocity; road edges are static boundary points. :meth:`SyntheticSceneEnv.scene` returns
-the :class:`~sb3_usdc.safety.scene.Scene` the safety filter consumes, like the intersection environment does.
+the :class:`~sb3_usdc.scene.Scene` the safety filter consumes, like the intersection environment does.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import gymnasium as gym
 import numpy as np
 
 from sb3_usdc.safety.constraints import BarrierPairs, barrier_values
-from sb3_usdc.safety.scene import Scene
+from sb3_usdc.scene import Scene
 
 EGO_OFFSETS = (-0.3, 1.25, 2.8)
 EGO_RADIUS = 1.1
@@ -98,7 +98,7 @@ class SyntheticSceneEnv(gym.Env):
         return np.concatenate([self.ego, self.vehicles.ravel()]).astype(np.float32)
 
     def scene(self) -> Scene:
-        """The current :class:`~sb3_usdc.safety.scene.Scene`."""
+        """The current :class:`~sb3_usdc.scene.Scene`."""
         centers, velocities = vehicle_circles(self.vehicles)
         boundary = self.boundary_points
         if self.kerb_y is not None:

@@ -148,7 +148,7 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
     every mode, and so does a non-finite sigma_JU, percentile or CVaR of ``u_RL`` in mode ``"usdc"`` (a sensor fault or
     diverged critics must stop the filter, not shrink its margin: ``docs/safety_filter.md``, "Reliability").
 
-    The environment must offer ``env.unwrapped.scene()`` returning a :class:`~sb3_usdc.safety.scene.Scene`.
+    The environment must offer ``env.unwrapped.scene()`` returning a :class:`~sb3_usdc.scene.Scene`.
     The cvxpy problems are built lazily in the process that steps the environment and are never pickled; nor is the
     estimator (:meth:`__getstate__`): with both back-ends a filtered environment pickles (checkpoints store it), and
     after unpickling mode ``"usdc"`` needs ``SafetyFilterCallback`` or :func:`~sb3_usdc.safety.callbacks.attach_model`
@@ -186,7 +186,7 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
         if not (np.allclose(space.low, -1.0) and np.allclose(space.high, 1.0)):
             raise ValueError(f"HOCBFSafetyFilter needs a normalised action space [-1, 1]^2, got {space.low}, {space.high}")
         if not callable(getattr(env.unwrapped, "scene", None)):
-            raise ValueError("HOCBFSafetyFilter needs env.unwrapped.scene() returning a sb3_usdc.safety.scene.Scene")
+            raise ValueError("HOCBFSafetyFilter needs env.unwrapped.scene() returning a sb3_usdc.scene.Scene")
         self.mode = mode
         self.estimator = estimator
         self.margin_signal = margin_signal

@@ -1,4 +1,4 @@
-"""Plain scene description consumed by the HOCBF safety filter.
+"""Plain scene description consumed by the HOCBF safety filter, filled by the environment (numpy only).
 
 The environment (or any other simulator) fills a :class:`Scene` once per control step; the
 safety filter needs nothing else, so it can be tested on synthetic scenes without highway-env.
