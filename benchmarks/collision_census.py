@@ -37,10 +37,11 @@ from collections import Counter
 import gymnasium as gym
 import numpy as np
 
+from sb3_usdc.envs import TASKS
+from sb3_usdc.envs.drivers import DRIVERS, LaneFollower
 from sb3_usdc.envs.traffic import CIRCLE_RADIUS, STOP_BRAKING
-from sb3_usdc.evaluate import TASKS, load_model, make_test_env
-from sb3_usdc.experts import DRIVERS, LaneFollower
-from sb3_usdc.safety.filter import STAGES
+from sb3_usdc.evaluate import load_model, make_test_env
+from sb3_usdc.safety.ladder import STAGES
 
 STILL_SPEED = 0.1
 """The ego stands still below this speed (m/s)."""

@@ -25,7 +25,7 @@ import torch as th
 from sb3_usdc.common.demonstrations import collect_demonstrations
 from sb3_usdc.dsac import DSAC
 from sb3_usdc.envs import ENV_ID, register_envs
-from sb3_usdc.experts import RuleBasedExpert
+from sb3_usdc.envs.drivers import RuleBasedExpert
 
 
 def attention(extractor_ln: bool, critic_ln: bool, **sizes) -> tuple[str, dict]:

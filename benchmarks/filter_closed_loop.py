@@ -39,8 +39,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from sb3_usdc.envs import ENV_ID, register_envs
-from sb3_usdc.experts import LaneFollower, RuleBasedExpert
+from sb3_usdc.envs import ENV_ID, TASKS, register_envs
+from sb3_usdc.envs.drivers import LaneFollower, RuleBasedExpert
 from sb3_usdc.safety import HOCBFSafetyFilter, attach_model
 
 Policy = Callable[[np.ndarray, np.random.Generator], np.ndarray]
@@ -71,9 +71,6 @@ def pursuit(env: gym.Env, throttle: float = 0.3, waypoint: int = 1) -> Policy:
         return np.array([throttle, np.clip(delta / max_steer, -1.0, 1.0)], dtype=np.float32)
 
     return act
-
-
-TASKS = ("left", "straight", "right")
 
 
 def driver(scripted: LaneFollower | RuleBasedExpert) -> Policy:

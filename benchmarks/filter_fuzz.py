@@ -39,8 +39,9 @@ import numpy as np
 import torch
 
 from sb3_usdc.envs import ENV_ID, register_envs
-from sb3_usdc.experts import LaneFollower, RuleBasedExpert
-from sb3_usdc.safety.filter import LEAST_VIOLATION_SPEED, FilterResult, LinearRows, SafetyFilter
+from sb3_usdc.envs.drivers import LaneFollower, RuleBasedExpert
+from sb3_usdc.safety.filter import FilterResult, SafetyFilter
+from sb3_usdc.safety.ladder import BACKENDS, LEAST_VIOLATION_SPEED, LinearRows
 from sb3_usdc.safety.synthetic import random_scenes
 from sb3_usdc.scene import Scene
 
@@ -49,7 +50,6 @@ FREQUENCIES = (5, 10)
 CONFIGS = (("direct", 1.0), ("usdc", 1.0), ("usdc", 20.0))
 """(margin, margin_gain): ``direct`` solves with sigma 0, ``usdc`` with a uniform percentile."""
 ROW_SETS = ("paper", "path")
-BACKENDS = ("fast", "cvxpy")
 GRID = 81
 """Lattice points per input of the search for an action better than a raw soft ``u_RL`` (:func:`raw_soft_evidence`)."""
 

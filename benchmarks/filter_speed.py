@@ -204,7 +204,7 @@ def qp_latency(scenes: list[Scene], u_rl: np.ndarray) -> dict[str, list[tuple[fl
         if backends["fast"].solve(matrix, rhs, low, high, target).status == "infeasible":
             soft_low = np.array([low[0], target[1]])
             for name, flt in filters.items():
-                solve = partial(flt.soft_backend.solve_soft, matrix, rhs, soft_low, target, target)
+                solve = partial(flt.ladder.soft_backend.solve_soft, matrix, rhs, soft_low, target, target)
                 solve()
                 times.setdefault(f"{name}, soft stage", []).append(timed(solve))
     return times

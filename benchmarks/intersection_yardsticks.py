@@ -30,13 +30,10 @@ from collections import Counter, defaultdict
 import gymnasium as gym
 import numpy as np
 
-from sb3_usdc.envs import ENV_ID, register_envs
+from sb3_usdc.envs import ENV_ID, TASKS, register_envs
+from sb3_usdc.envs.drivers import LaneFollower
 from sb3_usdc.envs.road import BOX_HALF_SIZE
 from sb3_usdc.evaluate import SCRIPTED_POLICIES
-from sb3_usdc.experts import LaneFollower
-
-TASKS = ("left", "straight", "right")
-
 
 EXTRA_CONFIG: dict = {}
 

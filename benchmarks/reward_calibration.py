@@ -21,10 +21,8 @@ from collections import defaultdict
 import gymnasium as gym
 import numpy as np
 
-from sb3_usdc.envs import ENV_ID, register_envs
+from sb3_usdc.envs import ENV_ID, TASKS, register_envs
 from sb3_usdc.evaluate import SCRIPTED_POLICIES
-
-TASKS = ("left", "straight", "right")
 
 
 def rollouts(episodes: int, policy_frequency: int, seed: int) -> list[dict]:

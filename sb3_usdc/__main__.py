@@ -25,9 +25,9 @@ import torch as th
 from stable_baselines3.common.monitor import Monitor
 
 from sb3_usdc import USDC
-from sb3_usdc.envs import ENV_ID, register_envs
-from sb3_usdc.evaluate import TASKS, evaluate_model, make_test_env, record_episode
-from sb3_usdc.evaluation import PAPER_TABLE_I, aggregate_seeds, format_table, table_rows, write_results
+from sb3_usdc.envs import ENV_ID, TASKS, register_envs
+from sb3_usdc.evaluate import evaluate_model, make_test_env, record_episode
+from sb3_usdc.metrics import PAPER_TABLE_I, aggregate_seeds, format_table, table_rows, write_results
 from sb3_usdc.safety import HOCBFSafetyFilter, SafetyFilterCallback
 
 SHIPPED_MODEL = "usdc_intersection.zip"

@@ -13,8 +13,8 @@ Examples::
     python -m sb3_usdc.evaluate --table docs/results/*.json
     python -m sb3_usdc.evaluate --policy expert --out runs/expert   # the rule-based expert row (not in the paper)
 
-``--policy expert`` (``sb3_usdc.experts.RuleBasedExpert``) and ``--policy never-yield`` (a lane follower at 8 m/s
-that never yields, ``sb3_usdc.experts.LaneFollower``) evaluate scripted drivers instead of zips, with the filter in
+``--policy expert`` (``sb3_usdc.envs.drivers.RuleBasedExpert``) and ``--policy never-yield`` (a lane follower at 8 m/s
+that never yields, ``sb3_usdc.envs.drivers.LaneFollower``) evaluate scripted drivers instead of zips, with the filter in
 ``off`` or ``direct`` mode.
 """
 
@@ -30,13 +30,12 @@ import gymnasium as gym
 import numpy as np
 from tqdm.auto import tqdm
 
-from sb3_usdc.envs import ENV_ID, register_envs
-from sb3_usdc.evaluation import EpisodeResult, aggregate_seeds, episode_outcome, format_table, table_rows, write_results
-from sb3_usdc.experts import DRIVERS
+from sb3_usdc.envs import ENV_ID, TASKS, register_envs
+from sb3_usdc.envs.drivers import DRIVERS
+from sb3_usdc.metrics import EpisodeResult, aggregate_seeds, episode_outcome, format_table, table_rows, write_results
+from sb3_usdc.safety.wrapper import MODES
 from sb3_usdc.zoo import ALGORITHMS
 
-TASKS = ("left", "straight", "right")
-FILTER_MODES = ("off", "usdc", "direct")
 SCRIPTED_POLICIES = {
     "expert": ("Rule-based expert (not in the paper)", DRIVERS["expert"]),
     "never-yield": ("Never-yield lane follower (not in the paper)", DRIVERS["never-yield"]),
@@ -147,7 +146,7 @@ def main(argv: list[str] | None = None) -> None:
         "--policy", default="model", choices=["model", *SCRIPTED_POLICIES], help="evaluate the zips, or a scripted driver"
     )
     parser.add_argument("--algo", default="usdc", choices=sorted(ALGORITHMS))
-    parser.add_argument("--filter-mode", default="off", choices=FILTER_MODES)
+    parser.add_argument("--filter-mode", default="off", choices=MODES)
     parser.add_argument("--name", default=None, help="method name in the table (default: algo and mode)")
     parser.add_argument("--episodes", type=int, default=200, help="test episodes per task")
     parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from benchmarks.collision_census import census_table, stage_severity, stop_arcs
-from sb3_usdc.safety.filter import STAGES
+from sb3_usdc.safety.ladder import STAGES
 
 
 class Route:

@@ -11,14 +11,8 @@ from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 from stable_baselines3.common.monitor import Monitor
 
 from sb3_usdc import DSAC
-from sb3_usdc.common.buffers import BootstrapReplayBuffer
-from sb3_usdc.common.demonstrations import (
-    DemonstrationCallback,
-    MixedReplayBuffer,
-    collect_demonstrations,
-    concatenate_samples,
-    fill_buffer,
-)
+from sb3_usdc.common.buffers import BootstrapReplayBuffer, MixedReplayBuffer, concatenate_samples
+from sb3_usdc.common.demonstrations import DemonstrationCallback, collect_demonstrations, fill_buffer
 
 ROOT = Path(__file__).resolve().parents[1]
 OBS = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)

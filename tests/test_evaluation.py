@@ -11,7 +11,7 @@ import pytest
 
 from sb3_usdc import ENV_ID, USDC, evaluate
 from sb3_usdc.evaluate import evaluate_model
-from sb3_usdc.evaluation import EpisodeResult, aggregate_seeds, episode_outcome, format_table, table_rows, task_metrics
+from sb3_usdc.metrics import EpisodeResult, aggregate_seeds, episode_outcome, format_table, table_rows, task_metrics
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -186,8 +186,8 @@ def test_learning_curves_of_several_methods_and_the_outcome_table(tmp_path):
 def test_record_episode_writes_a_gif(tmp_path):
     from PIL import Image
 
+    from sb3_usdc.envs.drivers import LaneFollower
     from sb3_usdc.evaluate import make_test_env, record_episode
-    from sb3_usdc.experts import LaneFollower
 
     env = make_test_env("right", "direct", None, env_config={"duration": 2}, render_mode="rgb_array")
     outcome, executed = record_episode(LaneFollower(env), env, seed=0, path=tmp_path / "gif" / "e.gif", every=2, size=64)

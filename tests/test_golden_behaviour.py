@@ -70,8 +70,8 @@ def _model():
 
 def episode_digest(driver: str, task: str, mode: str, model=None) -> str:
     """Digest of ``STEPS`` steps of one test episode (seed 20,000 + task index) of ``driver`` behind ``mode``."""
+    from sb3_usdc.envs.drivers import DRIVERS
     from sb3_usdc.evaluate import make_test_env
-    from sb3_usdc.experts import DRIVERS
 
     env = make_test_env(task, mode, model)
     policy = DRIVERS["expert"](env) if driver == "expert" else model

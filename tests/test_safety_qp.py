@@ -9,8 +9,9 @@ import pytest
 from sb3_usdc.safety import qp
 from sb3_usdc.safety.constraints import TTCBFRows, normalize_rows, row_violation
 from sb3_usdc.safety.cvxpy_backend import CvxpyQP
-from sb3_usdc.safety.filter import LadderProblem, LinearRows, SafetyFilter, SolveLog, StageOutcome
-from sb3_usdc.safety.qp import FEASIBILITY_TOL, ExactQP, ExactSoftQP, QPSolution, make_backend
+from sb3_usdc.safety.filter import SafetyFilter
+from sb3_usdc.safety.ladder import InfeasibilityLadder, LadderProblem, LinearRows, SolveLog, StageOutcome, make_backend
+from sb3_usdc.safety.qp import FEASIBILITY_TOL, ExactQP, ExactSoftQP, QPSolution
 from sb3_usdc.safety.synthetic import random_scenes
 from sb3_usdc.scene import Scene
 
@@ -385,7 +386,7 @@ class FailingBackend:
 @pytest.mark.parametrize("outcome", ["failed", "garbage", "nan"])
 def test_solver_failures_never_return_u_rl(outcome):
     flt = SafetyFilter()
-    flt.backend = flt.soft_backend = FailingBackend(outcome)
+    flt.ladder.backend = flt.ladder.soft_backend = FailingBackend(outcome)
     u_rl = np.array([3.0, 0.3])
     result = flt.solve(scene_ahead(10.0), u_rl)
     assert result.stage == "emergency"
@@ -397,7 +398,7 @@ def test_solver_failures_never_return_u_rl(outcome):
 
 def test_hard_failure_falls_to_soft_when_only_the_hard_backend_fails():
     flt = SafetyFilter()
-    flt.backend = FailingBackend("failed")
+    flt.ladder.backend = FailingBackend("failed")
     result = flt.solve(scene_ahead(10.0), np.array([3.0, 0.0]), sigma_ju=1.0)
     assert result.stage == "soft" and [s.split(":")[0] for s in result.statuses] == ["hard", "relaxed", "soft"]
 
@@ -433,7 +434,7 @@ def linear_ladder(
         w_full=0.0, w_plain=0.0, speed=speed,
     )  # fmt: skip
     log = SolveLog()
-    outcome = flt._ladder(problem, log)
+    outcome = flt.ladder.run(problem, log)
     if statuses is not None:
         statuses.extend(log.statuses)
     return outcome
@@ -491,7 +492,7 @@ def test_soft_stage_steers_to_meet_the_road_rows(backend):
 
 
 def test_emergency_action_brakes_fully_with_the_rl_steering():
-    u = SafetyFilter.emergency_action(LOW, np.array([2.0, 0.4]))
+    u = InfeasibilityLadder.emergency_action(LOW, np.array([2.0, 0.4]))
     np.testing.assert_array_equal(u, [-5.0, 0.4])
 
 
@@ -567,7 +568,7 @@ def test_soft_stage_stays_well_scaled_with_unreachable_rows():
 
 
 def test_least_violation_steering_on_hand_made_rows():
-    from sb3_usdc.safety.filter import least_violation_steering
+    from sb3_usdc.safety.ladder import least_violation_steering
 
     # t >= 0.5 cannot be met in [-0.3, 0.3]: the nearest end
     assert least_violation_steering(np.array([[0.0, 1.0]]), np.array([0.5]), np.array([0.0]), -0.3, 0.3, -0.2) == 0.3

@@ -6,10 +6,10 @@ import pytest
 from highway_env.vehicle.objects import Obstacle
 
 from sb3_usdc.envs import ENV_ID, register_envs
+from sb3_usdc.envs.drivers import LaneFollower, RuleBasedExpert
 from sb3_usdc.envs.junction import JunctionMap
 from sb3_usdc.envs.road import make_network, route_for
 from sb3_usdc.envs.traffic import JunctionIDMVehicle, idm_acceleration, zone_conflict
-from sb3_usdc.experts import LaneFollower, RuleBasedExpert
 
 
 def make_env(**config) -> gym.Env:

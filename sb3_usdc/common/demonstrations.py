@@ -1,6 +1,6 @@
 """Demonstrations in the replay buffer, RLPD-style (not in the paper; off unless asked for, labelled in every table).
 
-:class:`DemonstrationCallback` runs a scripted driver (by default the rule-based expert, ``sb3_usdc.experts``) for a
+:class:`DemonstrationCallback` runs a scripted driver (by default the rule-based expert, ``sb3_usdc.envs.drivers``) for a
 number of episodes in a copy of the training environment when training starts, stores its transitions in a second
 replay buffer of the model's own buffer class, and puts a :class:`MixedReplayBuffer` in the model's place: every
 gradient step then samples ``demo_fraction`` of its batch from the demonstrations and the rest from the agent's own
@@ -12,99 +12,17 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import torch as th
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.vec_env import VecNormalize
+
+from sb3_usdc.common.buffers import MixedReplayBuffer
 
 DEMONSTRATION_SEED = 1_000_000
 """Reset seed of the first demonstration episode (far from the evaluation seeds, 10,000 + i)."""
-
-
-def concatenate_samples(first: NamedTuple, second: NamedTuple) -> NamedTuple:
-    """
-    One batch of two sample batches of the same buffer class, field by field (``None`` fields stay ``None``).
-
-    :param first: samples of a replay buffer (tensors, or dicts of tensors for dict observations)
-    :param second: samples of the same class
-    """
-
-    def join(a: Any, b: Any) -> Any:
-        if a is None and b is None:
-            return None
-        if isinstance(a, dict):
-            return {key: th.cat([a[key], b[key]]) for key in a}
-        return th.cat([a, b])
-
-    if type(first) is not type(second):
-        raise TypeError(f"cannot join samples of {type(first).__name__} and {type(second).__name__}")
-    return type(first)(*(join(a, b) for a, b in zip(first, second, strict=True)))
-
-
-class MixedReplayBuffer(ReplayBuffer):
-    """
-    The agent's replay buffer with a fixed buffer of demonstrations beside it: ``sample(n)`` returns
-    ``round(demo_fraction * n)`` demonstration transitions after ``n - round(demo_fraction * n)`` of the agent's own.
-
-    Everything else (``add``, ``size``, ``pos``, ``full``, ``device``, ...) is the agent's buffer's: reading and setting
-    attributes goes through to it, so SB3's training loop, ``save_replay_buffer`` and ``load_replay_buffer`` work
-    unchanged (the pickle holds both buffers).
-
-    :param online: the model's own replay buffer
-    :param demonstrations: a buffer of the same class holding the demonstrations
-    :param demo_fraction: share of every batch drawn from ``demonstrations``, in [0, 1)
-    """
-
-    _own_attributes = ("online", "demonstrations", "demo_fraction")
-
-    def __init__(self, online: ReplayBuffer, demonstrations: ReplayBuffer, demo_fraction: float = 0.5) -> None:
-        # no ReplayBuffer.__init__: this object stores nothing itself
-        if type(online) is not type(demonstrations):
-            raise TypeError(
-                f"demonstrations must be a {type(online).__name__} like the agent's buffer, "
-                f"got {type(demonstrations).__name__}"
-            )
-        if not 0.0 <= demo_fraction < 1.0:
-            raise ValueError(f"demo_fraction must be in [0, 1), got {demo_fraction!r}")
-        if demonstrations.size() == 0:
-            raise ValueError("the demonstration buffer is empty")
-        object.__setattr__(self, "online", online)
-        object.__setattr__(self, "demonstrations", demonstrations)
-        object.__setattr__(self, "demo_fraction", float(demo_fraction))
-
-    def __getattr__(self, name: str) -> Any:
-        if name in MixedReplayBuffer._own_attributes:  # not set yet (unpickling): no recursion through self.online
-            raise AttributeError(name)
-        return getattr(self.online, name)
-
-    def __setattr__(self, name: str, value: Any) -> None:
-        if name in MixedReplayBuffer._own_attributes:
-            object.__setattr__(self, name, value)
-        else:  # e.g. SB3's ``replay_buffer.device = ...`` after loading
-            setattr(self.online, name, value)
-
-    def add(self, *args: Any, **kwargs: Any) -> None:
-        self.online.add(*args, **kwargs)
-
-    def extend(self, *args: Any, **kwargs: Any) -> None:
-        self.online.extend(*args, **kwargs)
-
-    def size(self) -> int:
-        return self.online.size()
-
-    def reset(self) -> None:
-        self.online.reset()
-
-    def sample(self, batch_size: int, env: VecNormalize | None = None) -> NamedTuple:  # type: ignore[override]
-        n_demo = round(self.demo_fraction * batch_size)
-        own = self.online.sample(batch_size - n_demo, env=env)
-        if n_demo == 0:
-            return own
-        return concatenate_samples(own, self.demonstrations.sample(n_demo, env=env))
 
 
 def collect_demonstrations(
@@ -172,7 +90,7 @@ class DemonstrationCallback(BaseCallback):
               n_episodes: 100
 
     :param n_episodes: demonstration episodes (at the training environment's policy frequency)
-    :param driver: name of a scripted driver of :data:`sb3_usdc.experts.DRIVERS` (``"expert"``: the rule-based
+    :param driver: name of a scripted driver of :data:`sb3_usdc.envs.drivers.DRIVERS` (``"expert"``: the rule-based
         expert), or a callable ``env -> policy`` with SB3's ``predict``
     :param demo_fraction: share of every batch drawn from the demonstrations (RLPD: 0.5)
     :param seed: reset seed of the first demonstration episode
@@ -193,7 +111,7 @@ class DemonstrationCallback(BaseCallback):
         if not 0.0 < demo_fraction < 1.0:
             raise ValueError(f"demo_fraction must be in (0, 1), got {demo_fraction!r}")
         if isinstance(driver, str):
-            from sb3_usdc.experts import DRIVERS
+            from sb3_usdc.envs.drivers import DRIVERS
 
             if driver not in DRIVERS:
                 raise ValueError(f"unknown driver {driver!r}, expected one of {sorted(DRIVERS)} or a callable")

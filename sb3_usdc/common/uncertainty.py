@@ -10,17 +10,15 @@ object the safety filter calls (it is what :class:`~sb3_usdc.usdc.USDC` hands to
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.preprocessing import is_image_space
 
+from sb3_usdc.common.policies import QuantileEnsemblePolicy
 from sb3_usdc.common.quantiles import cvar_weights
-
-if TYPE_CHECKING:
-    from sb3_usdc.usdc.policies import USDCPolicy
 
 ArrayT = TypeVar("ArrayT", th.Tensor, np.ndarray)
 
@@ -65,7 +63,7 @@ def all_finite(observation: Any) -> bool:
     return not np.issubdtype(array.dtype, np.inexact) or bool(np.isfinite(array).all())
 
 
-def critic_actions(policy: USDCPolicy, actions: np.ndarray) -> np.ndarray:
+def critic_actions(policy: QuantileEnsemblePolicy, actions: np.ndarray) -> np.ndarray:
     """
     Env-space actions as the critic takes them: float32, scaled to [-1, 1] by the policy.
 
@@ -226,12 +224,12 @@ class UncertaintyEstimator:
     :meth:`~sb3_usdc.common.policies.QuantileEnsembleCritic.predict_quantiles`); everything after it in numpy
     (float64), from one device-to-host copy of the quantiles (small numpy operations cost less than small torch ones).
 
-    :param policy: a :class:`~sb3_usdc.usdc.policies.USDCPolicy` (or a copy of one)
+    :param policy: a :class:`~sb3_usdc.common.policies.QuantileEnsemblePolicy` (USDC's, or a copy of one)
     :param tracker: the running buffers
     :param cvar_beta: CVaR level beta
     """
 
-    def __init__(self, policy: USDCPolicy, tracker: UncertaintyTracker, cvar_beta: float):
+    def __init__(self, policy: QuantileEnsemblePolicy, tracker: UncertaintyTracker, cvar_beta: float):
         self.policy = policy
         self.tracker = tracker
         self.cvar_beta = cvar_beta

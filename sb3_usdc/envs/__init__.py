@@ -8,7 +8,7 @@ from typing import Any
 
 from gymnasium.envs.registration import register, registry
 
-from sb3_usdc.envs.layout import ObservationLayout
+from sb3_usdc.envs.layout import TASKS, ObservationLayout
 
 ENV_ID = "sb3_usdc/Intersection-v0"
 
@@ -27,4 +27,4 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-__all__ = ["ENV_ID", "ObservationLayout", "UnsignalizedIntersectionEnv", "register_envs"]
+__all__ = ["ENV_ID", "TASKS", "ObservationLayout", "UnsignalizedIntersectionEnv", "register_envs"]

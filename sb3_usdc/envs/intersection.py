@@ -78,7 +78,7 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
                 "initial_exit_share": 0.5,  # share of the initial vehicles placed on exit lanes (past the junction)
                 "spawn_probability": 0.1,  # per policy step at 5 Hz, rescaled for other policy frequencies
                 "vehicle_speed_range": [6.0, 10.0],  # [m/s]
-                "traffic_model": "junction",  # or "highway-env" (its RegulatedRoad yielding, as before)
+                "traffic_model": "junction",  # or "highway-env" (its RegulatedRoad yielding)
                 "other_vehicles_type": None,  # None: the traffic model's own vehicle class
                 "yield_horizon": 2.0,  # [s] ("highway-env" traffic model only)
                 "crash_clear_time": 2.0,  # [s] crashed surrounding vehicles leave the road after this time

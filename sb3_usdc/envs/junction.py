@@ -1,8 +1,10 @@
-"""Junction geometry and timing shared by the traffic model (``traffic.py``) and the rule-based expert (``experts.py``).
+"""The junction's routes, shared by the traffic model (``traffic.py``), the drivers (``drivers.py``), the measurements
+and the scene builder.
 
 Everything here is derived from the road network alone (lane centres, priorities): the routes through the
-intersection as polylines with vectorised projection, the conflict zones between every pair of routes, and the
-travel-time model used for gap acceptance. None of it reads another vehicle's internal state.
+intersection as :class:`~sb3_usdc.geometry.Polyline` s (:class:`RoutePath`, and the finer :class:`ReferenceLine` of
+the ego's reward and observation), and the conflict zones between every pair of routes. None of it reads another
+vehicle's internal state; the plane geometry and the travel-time model are :mod:`sb3_usdc.geometry`'s.
 """
 
 from __future__ import annotations

@@ -3,38 +3,12 @@
 The QP works in ``u = [a_lon, tan(delta_f)]`` (physical units); :class:`SafetyFilter` takes and returns physical
 ``[a_lon, delta_f]`` like :class:`~sb3_usdc.scene.Scene`'s bounds.
 
-Infeasibility ladder (every returned ``u`` is re-checked against the rows of its stage; ``u_RL`` is never
-returned because a solve failed):
-
-1. ``"none"``: the clipped ``u_RL`` already meets the exact TTCBF condition ``g_i(u_RL) >= W(sigma_JU)`` of every
-   row: no solve.
-2. ``"hard"``: the QP with the full margin ``W(sigma_JU)``, its solution re-checked on the exact condition (the rows
-   of offset circles are linearised around ``u_RL``): where it breaks it, the rows are linearised again around the
-   solution and the QP solved again (``n_linearizations`` in all); a stage whose last solution still breaks the
-   exact condition is passed over.
-3. ``"relaxed"``: the same with the plain TTCBF margin ``W(0) = Gamma * dt^3`` (skipped when ``W(sigma_JU) = W(0)``).
-4. ``"soft"``: no input meets every row, so only slow down: ``min 1/2 |u - u_RL|^2 + rho * sum(s)`` with an L1
-   slack ``s >= 0`` on every normalised row that braking does not make worse (``A_i0 <= 0``; margin ``W(0)``) except
-   the lane-corridor rows (their drift is the steering's to correct: braking for it crawls the ego through the box),
-   the acceleration between ``a_min`` and that of ``u_RL`` and the steering fixed: that of ``u_RL`` if the clipped
-   ``u_RL`` meets the road rows, else the solution of the hard QP of the road rows alone (the nearest steering,
-   within the lateral-acceleration limits, that keeps the ego on the road; u_RL's if that QP fails). Solved exactly
-   in one variable for ``"fast"`` (:class:`~sb3_usdc.safety.qp.ExactSoftQP`), by the cvxpy problem (Clarabel) for
-   ``"cvxpy"``. The solution is accepted only if its soft objective is no worse than that of the two ends of its
-   acceleration range (a certificate against solvers that report success with a wrong point), and replaced by an
-   end of that range where the end is no worse. Where that end is ``u_RL`` itself (the violated rows are ones braking
-   makes worse or cannot change, or ``u_RL`` already brakes fully), ``u_RL`` is returned as it is:
-   ``intervened=False``, ``meets_rows=False``.
-5. ``"emergency"``: full braking ``a_lon = a_min`` with the soft stage's steering. Pure numpy, it cannot fail.
-
-A solution is accepted when its status is ``"optimal"`` or ``"inaccurate"``, it is finite, inside the box (to
-``tol``) and, for the hard stages, violates no linear row by more than ``tol`` and no exact row by more than ``tol``
-(normalised by the row's gradient norm). Non-finite rows count as violated.
+The infeasibility ladder that settles on ``u_CBF`` when ``u_RL`` breaks a row is :mod:`sb3_usdc.safety.ladder`.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -43,25 +17,25 @@ from sb3_usdc.safety.constraints import (
     ROAD_MODELS,
     BarrierPairs,
     TTCBFRows,
-    normalize_rows,
-    row_violation,
     select_pairs,
     ttcbf_rows,
 )
-from sb3_usdc.safety.cvxpy_backend import CvxpyQP
+from sb3_usdc.safety.ladder import (
+    BACKENDS,
+    SOFT_STEERINGS,
+    InfeasibilityLadder,
+    LadderProblem,
+    LinearRows,
+    SolveLog,
+    StageOutcome,
+    make_backend,
+)
 from sb3_usdc.safety.path_rows import PathRows
-from sb3_usdc.safety.qp import BACKENDS, FEASIBILITY_TOL, ExactSoftQP, QPSolution, make_backend
 from sb3_usdc.scene import Scene
 
 CONSTRAINT_SETS = ("paper", "path")
 MARGIN_FORMS = ("multiplicative", "additive")
-SOFT_STEERINGS = ("road", "rl")
-STAGES = ("none", "hard", "relaxed", "soft", "emergency")
 BARRIER_FIELDS = ("offsets", "points", "velocities", "radii", "is_obstacle")
-
-
-LEAST_VIOLATION_SPEED = 1.0
-"""Speed (m/s) from which the soft stage steers to break the road rows least where no steering meets them."""
 
 
 def uncertainty_margin(gamma: float, dt: float, sigma_ju: float, form: str = "multiplicative", gain: float = 1.0) -> float:
@@ -80,36 +54,6 @@ def uncertainty_margin(gamma: float, dt: float, sigma_ju: float, form: str = "mu
     if form == "additive":
         return base + gain * sigma
     raise ValueError(f"Unknown margin form {form!r}, expected one of {MARGIN_FORMS}")
-
-
-def least_violation_steering(
-    matrix: np.ndarray, rhs: np.ndarray, accelerations: np.ndarray, low: float, high: float, preferred: float
-) -> float:
-    """
-    The ``tan(delta_f)`` in ``[low, high]`` that minimises the total violation ``sum_i max(0, b_i - A_i u)`` of the
-    rows ``A u >= b`` over ``u = (a, tan(delta_f))`` with ``a`` one of ``accelerations``; among equal ones the
-    nearest to ``preferred``. For a fixed ``a`` the violation is convex and piecewise linear in ``tan(delta_f)``, so
-    its minimum lies at a kink ``(b_i - A_i0 a) / A_i1`` or an end of the range: exact over those candidates.
-
-    :param matrix: rows, shape (n, 2)
-    :param rhs: right-hand sides, shape (n,)
-    :param accelerations: the accelerations to try, shape (k,)
-    :param low: lower end of the steering range (``tan(delta_f)``)
-    :param high: upper end
-    :param preferred: the steering to keep among equal violations (``u_RL``'s)
-    """
-    slopes = matrix[:, 1]
-    candidates, violations = [], []
-    for a in np.atleast_1d(accelerations):
-        needed = rhs - matrix[:, 0] * a  # A_i1 t >= needed_i
-        kinks = needed[slopes != 0.0] / slopes[slopes != 0.0]
-        points = np.clip(np.concatenate([kinks, [low, high, preferred]]), low, high)
-        candidates.append(points)
-        violations.append(np.maximum(needed[:, None] - slopes[:, None] * points[None], 0.0).sum(axis=0))
-    points, violation = np.concatenate(candidates), np.concatenate(violations)
-    # equal up to rounding (rows nearly independent of the steering, e.g. at rest): the nearest to the preferred
-    least = violation <= violation.min() + 1e-9 * (1.0 + violation.min())
-    return float(points[least][np.argmin(np.abs(points[least] - preferred))])
 
 
 def critic_vote(cvar_rl: np.ndarray, cvar_cbf: np.ndarray, percentile: float) -> tuple[float, bool]:
@@ -164,101 +108,6 @@ class FilterResult:
     statuses: list[str]
 
 
-@dataclass(frozen=True)
-class LinearRows:
-    """
-    Linear TTCBF rows (E27) of one linearisation, normalised to unit ``|A_i|``, margin not included:
-    ``g_i(u) >= W`` becomes ``A_i u >= b_i + W / |A_i|``.
-
-    :param matrix: ``A``, shape (k, 2)
-    :param rhs: ``b``, shape (k,)
-    :param norms: ``|A_i|`` before normalisation (1 for rows that do not depend on ``u``), shape (k,)
-    """
-
-    matrix: np.ndarray
-    rhs: np.ndarray
-    norms: np.ndarray
-
-    @classmethod
-    def around(cls, rows: TTCBFRows, nominal: np.ndarray) -> LinearRows:
-        """``rows`` linearised around ``nominal`` (exact there) and normalised."""
-        return cls(*normalize_rows(*rows.linearize(nominal)))
-
-    def bound(self, margin: float) -> np.ndarray:
-        """The normalised right-hand sides for the margin ``W`` (E29-E30): ``b_i + W / |A_i|``."""
-        return self.rhs + margin / self.norms
-
-
-@dataclass(frozen=True)
-class LadderProblem:
-    """
-    One step's data for the infeasibility ladder, in QP units ``u = [a_lon, tan(delta_f)]``.
-
-    :param rows: the exact TTCBF rows (E25, quadratic in ``u`` for offset circles)
-    :param linear: ``rows`` linearised around ``target``
-    :param road: True for road rows, shape (k,)
-    :param lane: True for the lane-corridor rows among them (``constraints="path"``), shape (k,)
-    :param low: the QP box with the filter's steering limits (:meth:`SafetyFilter.steering_limits`)
-    :param high: upper end of that box
-    :param target: the clipped ``u_RL``
-    :param w_full: ``W(sigma_JU)``
-    :param w_plain: ``W(0)``
-    :param speed: the ego's speed (m/s)
-    """
-
-    rows: TTCBFRows
-    linear: LinearRows
-    road: np.ndarray
-    lane: np.ndarray
-    low: np.ndarray
-    high: np.ndarray
-    target: np.ndarray
-    w_full: float
-    w_plain: float
-    speed: float
-
-
-@dataclass(frozen=True)
-class StageOutcome:
-    """
-    The action a ladder stage settled on, with its checks (see :class:`FilterResult` for the fields).
-
-    :param u: the action in QP units
-    :param stage: the stage
-    :param margin: the stage's margin (``W(sigma_JU)`` for ``"none"``/``"hard"``, ``W(0)`` below)
-    :param max_violation: on the stage's last linear rows
-    :param ttcbf_residual: on the exact condition
-    :param meets_rows: every exact row holds within ``tol``
-    :param linearizations: linearisations used
-    """
-
-    u: np.ndarray
-    stage: str
-    margin: float
-    max_violation: float
-    ttcbf_residual: float
-    meets_rows: bool
-    linearizations: int
-
-
-@dataclass
-class SolveLog:
-    """
-    The back-end solves of one filter step.
-
-    :param statuses: ``label:raw status`` of every solve, in order
-    :param solve_time: their total wall-clock time (s)
-    """
-
-    statuses: list[str] = field(default_factory=list)
-    solve_time: float = 0.0
-
-    def record(self, label: str, solution: QPSolution) -> None:
-        """Log one solve."""
-        self.statuses.append(f"{label}:{solution.raw_status}")
-        self.solve_time += solution.solve_time
-
-
 class SafetyFilter:
     """
     Uncertainty-embedded HOCBF safety filter (paper section III-B) on a :class:`~sb3_usdc.scene.Scene`.
@@ -285,7 +134,7 @@ class SafetyFilter:
     :param max_lateral_acceleration: largest lateral acceleration ``v^2 tan(delta) / L`` (m/s^2) of the filter's own
         steering (:meth:`steering_limits`); the steering of ``u_RL`` is always allowed; None: the whole box
     :param soft_steering: steering of the ``soft`` and ``emergency`` stages: ``"road"`` (u_RL's where it meets the
-        road rows, else the nearest that does) or ``"rl"`` (always u_RL's, as before the road option existed)
+        road rows, else the nearest that does) or ``"rl"`` (always u_RL's)
     :param tol: acceptance tolerance on normalised rows and on the box
     :param path_rows: settings of the path rows (``constraints="path"``; None: the defaults of ``PathRows``)
     """
@@ -349,9 +198,15 @@ class SafetyFilter:
         self.max_lateral_acceleration = max_lateral_acceleration
         self.soft_steering = soft_steering
         self.tol = tol
-        self.backend = make_backend(backend, self.n_rows, soft_penalty)
-        # the soft stage: the cvxpy problem for the reference back-end, the exact one-variable solver otherwise
-        self.soft_backend = self.backend if isinstance(self.backend, CvxpyQP) else ExactSoftQP(soft_penalty)
+        self.ladder = InfeasibilityLadder(
+            make_backend(backend, self.n_rows, soft_penalty), n_linearizations, soft_penalty, soft_steering, tol
+        )
+        """The stages below ``"none"`` (:class:`~sb3_usdc.safety.ladder.InfeasibilityLadder`), over the back-end."""
+
+    @property
+    def backend(self):
+        """The hard-QP back-end (the ladder's)."""
+        return self.ladder.backend
 
     def margin(self, dt: float, sigma_ju: float) -> float:
         """``W(sigma_JU)`` for this filter's settings."""
@@ -431,7 +286,7 @@ class SafetyFilter:
             speed=float(scene.ego_state[2]),
         )
         log = SolveLog()
-        return self._result(self._ladder(problem, log), target, log, w_full, len(road), min_h)
+        return self._result(self.ladder.run(problem, log), target, log, w_full, len(road), min_h)
 
     def rows(self, scene: Scene) -> tuple[TTCBFRows, np.ndarray]:
         """
@@ -487,168 +342,6 @@ class SafetyFilter:
     @staticmethod
     def _physical(u: np.ndarray) -> np.ndarray:
         return np.array([u[0], np.arctan(u[1])])
-
-    def _accept(self, solution: QPSolution, matrix: np.ndarray, rhs: np.ndarray, low: np.ndarray, high: np.ndarray) -> bool:
-        if solution.status not in ("optimal", "inaccurate") or solution.u is None or not np.all(np.isfinite(solution.u)):
-            return False
-        in_box = bool(np.all(solution.u >= low - self.tol) and np.all(solution.u <= high + self.tol))
-        return in_box and row_violation(matrix, rhs, solution.u) <= self.tol
-
-    def _outcome(
-        self, problem: LadderProblem, u: np.ndarray, stage: str, margin: float, linear: LinearRows, linearizations: int
-    ) -> StageOutcome:
-        """A stage's action ``u`` with its checks on the linear rows ``linear`` and on the exact condition."""
-        gaps = problem.rows.values(u) - margin  # g_i(u) - W (E25 with the margin of E29-E30)
-        normalised = gaps / linear.norms
-        return StageOutcome(
-            u=u,
-            stage=stage,
-            margin=margin,
-            max_violation=row_violation(linear.matrix, linear.bound(margin), u),
-            ttcbf_residual=float(np.min(gaps)),
-            meets_rows=bool(np.all(np.isfinite(normalised)) and np.min(normalised) >= -self.tol),
-            linearizations=linearizations,
-        )
-
-    def _ladder(self, problem: LadderProblem, log: SolveLog) -> StageOutcome:
-        """Down the ladder from ``"hard"`` (module docstring)."""
-        stages = [("hard", problem.w_full)]
-        if problem.w_full > problem.w_plain:
-            stages.append(("relaxed", problem.w_plain))
-        for stage, margin in stages:
-            outcome = self._qp_stage(problem, stage, margin, log)
-            if outcome is not None:
-                return outcome
-        return self._soft_stage(problem, log)
-
-    def _qp_stage(self, problem: LadderProblem, stage: str, margin: float, log: SolveLog) -> StageOutcome | None:
-        """
-        The QP (E28) of a hard stage, re-checked on the exact TTCBF condition ``g_i(u) >= W`` (None: next stage).
-
-        The rows of offset circles are exact only at their nominal action (the clipped ``u_RL`` first): a solution
-        away from it may break the exact, quadratic condition. The rows are then linearised again around that solution
-        (exact there) and the QP solved again, ``n_linearizations`` times in all; the first solution that meets the
-        exact condition is the stage's.
-        """
-        linear = problem.linear
-        for k in range(1, self.n_linearizations + 1):
-            label = stage if k == 1 else f"{stage}@{k}"
-            rhs = linear.bound(margin)
-            if row_violation(linear.matrix, rhs, problem.target) <= FEASIBILITY_TOL:
-                # u_RL meets the rows: it is the QP's optimum, decided here for both back-ends (an interior-point
-                # solver returns such an unconstrained optimum only to its tolerance, and the filter would count an
-                # intervention, hold a vote and label a safe u_RL "rl-unsafe")
-                u = problem.target
-                log.statuses.append(f"{label}:u_RL feasible")
-            else:
-                solution = self.backend.solve(linear.matrix, rhs, problem.low, problem.high, problem.target)
-                log.record(label, solution)
-                if not self._accept(solution, linear.matrix, rhs, problem.low, problem.high):
-                    return None
-                u = np.clip(solution.u, problem.low, problem.high)
-            outcome = self._outcome(problem, u, stage, margin, linear, k)
-            if outcome.meets_rows:
-                return outcome
-            log.statuses.append(f"{label}:exact condition violated ({outcome.ttcbf_residual:.3g})")
-            linear = LinearRows.around(problem.rows, outcome.u)
-        return None
-
-    def _soft_stage(self, problem: LadderProblem, log: SolveLog) -> StageOutcome:
-        """The ``"soft"`` stage, or ``"emergency"`` where its solution is not accepted (module docstring)."""
-        linear, target, low = problem.linear, problem.target, problem.low
-        plain = linear.bound(problem.w_plain)
-        # no input meets every row: only slow down. The soft problem fixes the steering and trades braking
-        # (a_min <= a <= a_RL) against the L1 violation of the rows that braking does not make worse (A_i0 <= 0:
-        # obstacles ahead, kerbs). Free steering would buy the obstacle rows' violation back with full lock (their
-        # weight grows with v^2) and throw the ego off its path at speed; the rows of a vehicle closing in from behind
-        # (up to 9, more than those of the one ahead) would veto the braking or push the ego on into the box: that
-        # vehicle has to keep its distance (its rows are still reported in max_violation). The steering is that of
-        # u_RL, or, where u_RL breaks a road row, the nearest steering (within the lateral-acceleration limits) that
-        # meets every road row with some a in [a_min, a_RL]: braking with the wheels turned towards the kerb would
-        # leave the road.
-        steering = self._road_steering(problem, plain, log)
-        soft_low, soft_high = np.array([low[0], steering]), np.array([target[0], steering])
-        # the lane-corridor rows are left to the steering: braking for a drift within the road only slows the ego
-        # where it stands, inside the box in the foes' lanes (census, docs/safety_filter.md "Collision census")
-        ahead = (linear.matrix[:, 0] <= 0.0) & ~problem.lane
-        soft_matrix, soft_rhs = linear.matrix[ahead], plain[ahead]
-        # rows violated (or satisfied) everywhere in that box only add a constant to the soft objective beyond these
-        # bounds: clipping b there leaves the optimum unchanged and keeps the solver's data well scaled
-        reach_low = np.sum(np.minimum(soft_matrix * soft_low, soft_matrix * soft_high), axis=1)
-        reach_high = np.sum(np.maximum(soft_matrix * soft_low, soft_matrix * soft_high), axis=1)
-        clipped = np.clip(soft_rhs, reach_low - 1.0, reach_high + 1.0)
-        solution = self.soft_backend.solve_soft(soft_matrix, clipped, soft_low, soft_high, target)
-        log.record("soft", solution)
-        emergency = self.emergency_action(low, soft_high)
-        if self._accept(solution, np.zeros((0, 2)), np.zeros(0), soft_low, soft_high):
-            u = np.clip(solution.u, soft_low, soft_high)
-            # certificate: the soft optimum cannot be worse than the two points of its box we know (a_RL, braking)
-            at_rl, at_emergency, at_u = self._soft_objective(
-                soft_matrix, soft_rhs, target, np.stack([soft_high, emergency, u])
-            )
-            best_known = min(at_rl, at_emergency)
-            if at_u <= best_known + 1e-6 * (1.0 + abs(best_known)):
-                # an optimum at an end of the range comes from an interior-point solver only to its tolerance, from
-                # inside: the end itself where it is no worse. At a_RL with u_RL's steering that is u_RL as it is:
-                # nothing braking-only does better (the violated rows are ones braking makes worse or cannot change)
-                if at_rl <= at_u:
-                    u = soft_high
-                elif at_emergency <= at_u:
-                    u = emergency
-                return self._outcome(problem, u, "soft", problem.w_plain, linear, 1)
-            log.statuses.append("soft:rejected")
-        return self._outcome(problem, emergency, "emergency", problem.w_plain, linear, 1)
-
-    def _road_steering(self, problem: LadderProblem, plain: np.ndarray, log: SolveLog) -> float:
-        """
-        ``tan(delta_f)`` of the soft and emergency stages: ``u_RL``'s where the clipped ``u_RL`` meets the road rows
-        (margin ``W(0)``), else that of the hard QP (E28) of the road rows alone over ``[a_min, a_RL] x`` the
-        steering box, else (no steering meets them all) :func:`least_violation_steering` at ``a_min`` or ``a_RL``
-        when the ego moves at :data:`LEAST_VIOLATION_SPEED` or more (below, u_RL's: the steering cannot take a car
-        that creeps off the road within a step, and the rows' steering terms are then their linearisation's only).
-
-        The first case needs no solve: the QP's optimum is ``u_RL`` itself, a corner of its box with no active
-        multiplier, which an interior-point solver (Clarabel, back-end ``"cvxpy"``) returns only to about the square
-        root of its tolerance (1e-5 at its defaults), from inside the box.
-
-        :param plain: the normalised right-hand sides of every row with the margin ``W(0)``
-        """
-        target = problem.target
-        if self.soft_steering == "rl" or not np.any(problem.road):
-            return float(target[1])
-        matrix, rhs = problem.linear.matrix[problem.road], plain[problem.road]
-        if row_violation(matrix, rhs, target) <= FEASIBILITY_TOL:
-            return float(target[1])
-        road_high = np.array([target[0], problem.high[1]])
-        solution = self.backend.solve(matrix, rhs, problem.low, road_high, target)
-        log.record("road", solution)
-        if not self._accept(solution, matrix, rhs, problem.low, road_high):
-            if problem.speed < LEAST_VIOLATION_SPEED:
-                return float(target[1])
-            # no steering meets every road row: the one that breaks them least (in the rows' own units, braking or
-            # at a_RL), not u_RL's, which may be what is taking the ego off the road
-            norms = problem.linear.norms[problem.road]
-            accelerations = np.array([problem.low[0], target[0]])
-            return least_violation_steering(
-                matrix * norms[:, None], rhs * norms, accelerations, problem.low[1], problem.high[1], target[1]
-            )
-        return float(solution.u[1])
-
-    def _soft_objective(self, matrix: np.ndarray, rhs: np.ndarray, target: np.ndarray, points: np.ndarray) -> np.ndarray:
-        """
-        ``1/2 |u - u_RL|^2 + rho * sum_i max(0, b_i - A_i u)``, the objective of the soft stage, at every ``u`` of
-        ``points``.
-
-        :param points: shape (m, 2)
-        :return: shape (m,)
-        """
-        slack = np.maximum(rhs[:, None] - matrix @ points.T, 0.0)
-        return 0.5 * np.sum((points - target) ** 2, axis=1) + self.soft_penalty * np.sum(slack, axis=0)
-
-    @staticmethod
-    def emergency_action(low: np.ndarray, target: np.ndarray) -> np.ndarray:
-        """Full braking with the steering of ``target`` (the soft stage's: u_RL's or the road-keeping one)."""
-        return np.array([low[0], target[1]])
 
     def __repr__(self) -> str:
         return (

@@ -20,12 +20,8 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
-
-if TYPE_CHECKING:
-    from sb3_usdc.safety.cvxpy_backend import CvxpyQP
 
 FEASIBILITY_TOL = 1e-9
 
@@ -265,21 +261,3 @@ class ExactSoftQP:
         ).sum(axis=1)
         u = np.array([candidates[int(np.argmin(objective))], low[1]])
         return QPSolution(u, "optimal", time.perf_counter() - start, "exact soft")
-
-
-BACKENDS = ("fast", "cvxpy")
-
-
-def make_backend(name: str, n_rows: int, soft_penalty: float = 100.0) -> ExactQP | CvxpyQP:
-    """
-    The hard-QP back-end called ``name`` (``"fast"`` or ``"cvxpy"``).
-
-    :raises ValueError: for an unknown name
-    """
-    if name == "fast":
-        return ExactQP()
-    if name == "cvxpy":
-        from sb3_usdc.safety.cvxpy_backend import CvxpyQP  # the module imports this one
-
-        return CvxpyQP(n_rows, soft_penalty)
-    raise ValueError(f"Unknown QP back-end {name!r}, expected one of {BACKENDS}")

@@ -56,7 +56,7 @@ class SafetyReport:
     One filter step, as ``info["safety"]`` (``dataclasses.asdict``): see ``docs/safety_filter.md``.
 
     :param mode: the wrapper's mode
-    :param stage: ladder stage (:data:`~sb3_usdc.safety.filter.STAGES`), or ``"off"``
+    :param stage: ladder stage (:data:`~sb3_usdc.safety.ladder.STAGES`), or ``"off"``
     :param executed: one of :data:`EXECUTED`: ``"rl"`` (``u_RL``, which meets every row; in mode ``"off"``
         unchecked), ``"cbf"`` (``u_CBF``, which differs from ``u_RL`` and meets every row of its stage on the exact
         condition), ``"rl-unsafe"`` (``u_RL`` although it breaks a row: chosen by the vote, or the soft/emergency
@@ -161,10 +161,8 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
         ``margin_gain`` 1 the margin goes from ``W(0)`` to ``2 W(0)``) or ``"sigma_ju"`` (sigma_JU in return units,
         the paper's wording; with the calibrated reward sigma_JU is 5-30, which makes ``W`` 5-30 times ``W(0)`` and the
         hard QP infeasible at most steps: ``docs/safety_filter.md``, "Margin W")
-    :param filter_kwargs: keyword arguments of :class:`~sb3_usdc.safety.filter.SafetyFilter` (``n_obstacles``,
-        ``n_boundary``, ``decay``, ``gamma``, ``margin_form``, ``margin_gain``, ``constant_velocity``,
-        ``road_model``, ``backend``, ``n_linearizations``, ``soft_penalty``, ``max_lateral_acceleration``, ``soft_steering``,
-        ``tol``); see ``docs/safety_filter.md``
+    :param filter_kwargs: keyword arguments of :class:`~sb3_usdc.safety.filter.SafetyFilter` (every one of its
+        parameters, e.g. ``constraints``, ``path_rows``, ``backend``, ``margin_gain``); see ``docs/safety_filter.md``
     """
 
     def __init__(
