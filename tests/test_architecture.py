@@ -155,7 +155,10 @@ def test_no_module_over_500_lines(name):
 
 @pytest.mark.parametrize(
     ("old", "new", "name"),
-    [("sb3_usdc.experts", "sb3_usdc.envs.drivers", "RuleBasedExpert"), ("sb3_usdc.evaluation", "sb3_usdc.metrics", "table_rows")],
+    [
+        ("sb3_usdc.experts", "sb3_usdc.envs.drivers", "RuleBasedExpert"),
+        ("sb3_usdc.evaluation", "sb3_usdc.metrics", "table_rows"),
+    ],
 )
 def test_deprecated_modules_reexport_their_new_home(old, new, name):
     import importlib
