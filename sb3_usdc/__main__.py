@@ -14,8 +14,7 @@ not a trained agent (``docs/results/`` has real budgets).
 from __future__ import annotations
 
 import argparse
-import os
-import tempfile
+import sys
 import time
 from importlib import resources
 from pathlib import Path
@@ -26,7 +25,7 @@ from stable_baselines3.common.monitor import Monitor
 
 from sb3_usdc import USDC
 from sb3_usdc.envs import ENV_ID, register_envs
-from sb3_usdc.evaluate import TASKS, evaluate_model, make_test_env, record_episode
+from sb3_usdc.evaluate import TASKS, RenderingError, evaluate_model, make_test_env, record_episode
 from sb3_usdc.evaluation import PAPER_TABLE_I, aggregate_seeds, format_table, table_rows, write_results
 from sb3_usdc.safety import HOCBFSafetyFilter, SafetyFilterCallback
 
@@ -97,13 +96,16 @@ def main(argv: list[str] | None = None) -> None:
     print(format_table({name: table, "paper: USDC": PAPER_TABLE_I["USDC"]}, {name: 1, "paper: USDC": 1}))
     print(f"{len(results)} episodes in {(time.perf_counter() - start) / 60:.1f} min; every episode in {args.out}/table.csv")
     if not args.no_gif:
-        # highway-env renders through pygame / SDL, which complains on stderr without a runtime folder (headless)
-        os.environ.setdefault("XDG_RUNTIME_DIR", tempfile.gettempdir())
         for task in TASKS:
             env = make_test_env(task, args.filter_mode, model, render_mode="rgb_array")
             gif = args.out / f"episode_{task}.gif"
-            outcome, executed = record_episode(model, env, seed=10_000, path=gif, every=2)
-            env.close()
+            try:
+                outcome, executed = record_episode(model, env, seed=10_000, path=gif, every=2)
+            except RenderingError as error:
+                print(f"GIFs skipped: {error}", file=sys.stderr)
+                break
+            finally:
+                env.close()
             share = sum(label.startswith("cbf") for label in executed) / max(len(executed), 1)
             print(f"{gif}: {task}, {outcome}, {len(executed)} steps, filter's action executed in {share:.0%} of them")
 

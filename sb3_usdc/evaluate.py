@@ -22,7 +22,9 @@ from __future__ import annotations
 
 import argparse
 import json
-from collections.abc import Callable
+import os
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -102,9 +104,37 @@ def evaluate_model(
     return results
 
 
+class RenderingError(RuntimeError):
+    """highway-env could not draw the environment headless (pygame failed, or the frames came out blank)."""
+
+
+@contextmanager
+def offscreen_video_driver() -> Iterator[None]:
+    """
+    Within the block, pygame's display opens on SDL's ``offscreen`` video driver, whatever ``SDL_VIDEODRIVER`` says.
+
+    The first ``render()`` of a highway-env environment makes its viewer, which initialises pygame's display even
+    with ``render_mode="rgb_array"``, where it only draws on in-memory surfaces. That fails when ``SDL_VIDEODRIVER``
+    names no usable driver (``x11`` without a display; ``""``, which pygame-ce reads as ``windows``), and under
+    ``SDL_VIDEODRIVER=dummy`` the viewer disables its drawing: every frame is one blank colour. SDL's ``offscreen``
+    driver needs no display, and highway-env draws under it. The variable is restored on leaving the block.
+    """
+    previous = os.environ.get("SDL_VIDEODRIVER")
+    os.environ["SDL_VIDEODRIVER"] = "offscreen"
+    try:
+        yield
+    finally:
+        if previous is None:
+            del os.environ["SDL_VIDEODRIVER"]
+        else:
+            os.environ["SDL_VIDEODRIVER"] = previous
+
+
 def record_episode(policy: Any, env: gym.Env, seed: int, path: Path, every: int = 1, size: int = 300) -> tuple[str, list[str]]:
     """
     Run one deterministic episode in ``env`` (made with ``render_mode="rgb_array"``) and write it as an animated GIF.
+
+    Draws headless whatever ``SDL_VIDEODRIVER`` says (:func:`offscreen_video_driver`).
 
     :param policy: anything with SB3's ``predict``
     :param env: the test environment (behind the safety filter or not)
@@ -114,11 +144,18 @@ def record_episode(policy: Any, env: gym.Env, seed: int, path: Path, every: int 
     :param size: width and height of the frames (pixels)
     :return: the episode's outcome and, per step, which action was executed (``info["safety"]["executed"]`` behind
         the filter: ``rl``, ``cbf``, ...; ``rl`` without it)
+    :raises RenderingError: when pygame cannot draw, or a frame is one blank colour (no GIF is written)
     """
+    import pygame
     from PIL import Image
 
     obs, info = env.reset(seed=seed)
-    frames, executed, done = [env.render()], [], False
+    try:
+        with offscreen_video_driver():  # the first render() makes highway-env's viewer
+            frames = [env.render()]
+    except pygame.error as error:
+        raise RenderingError(f"pygame cannot draw the environment headless: {error}") from error
+    executed, done = [], False
     while not done:
         action, _ = policy.predict(obs, deterministic=True)
         obs, _, terminated, truncated, info = env.step(action)
@@ -126,6 +163,11 @@ def record_episode(policy: Any, env: gym.Env, seed: int, path: Path, every: int 
         executed.append(info["safety"]["executed"] if "safety" in info else "rl")
         if len(executed) % every == 0 or done:
             frames.append(env.render())
+    if any((frame == frame[0, 0]).all() for frame in frames):
+        raise RenderingError(
+            "highway-env rendered a blank frame (one colour): was the viewer made outside record_episode, "
+            "under SDL_VIDEODRIVER=dummy?"
+        )
     images = [Image.fromarray(frame).resize((size, size)) for frame in frames]
     path.parent.mkdir(parents=True, exist_ok=True)
     fps = env.unwrapped.config["policy_frequency"] / every
