@@ -12,6 +12,8 @@ name           algorithm  configuration                        evaluated with (`
 ``dir-cbf``    USDC       the ``usdc`` runs                     ``--algo usdc --filter-mode direct``
 =============  =========  ===================================  ===========================================
 
+The YAML files are the package's own (:func:`default_conf_dir`: the repository's ``hyperparams/`` from a checkout,
+the copy inside an installed package otherwise), from any current directory; ``--conf-dir`` gives another folder.
 Runs go to ``logs/<algo>/sb3_usdc-Intersection-v0_<id>/`` (rl-zoo3's layout); extra arguments are passed to rl-zoo3.
 
 ``--demonstrations N`` (not in the paper, off by default; label such runs "+ expert data" in every table) adds
@@ -29,7 +31,21 @@ import yaml
 
 from sb3_usdc.envs import ENV_ID
 
-HYPERPARAMS = Path("hyperparams")  # the repository's folder: run from the repository root, or pass --conf-dir
+
+def default_conf_dir() -> Path:
+    """
+    The folder of the baselines' YAML files.
+
+    An installed package's own copy (``sb3_usdc/hyperparams/``, copied from the repository's top-level
+    ``hyperparams/`` when the wheel is built, see ``setup.py``); from a checkout or an editable install, which have
+    no such copy, the repository's ``hyperparams/`` itself. Either way, whatever the current directory.
+    """
+    package = Path(__file__).resolve().parent
+    installed = package / "hyperparams"
+    return installed if installed.is_dir() else package.parent / "hyperparams"
+
+
+HYPERPARAMS = default_conf_dir()
 BASELINES = {
     "pure-dsac": ("dsac", "pure_dsac.yml", "off"),
     "dsac": ("dsac", "dsac.yml", "off"),
@@ -55,7 +71,7 @@ def zoo_arguments(name: str, seed: int, steps: int | None, conf_dir: Path = HYPE
         raise ValueError("dir-cbf is not trained on its own: it evaluates the usdc runs with --filter-mode direct")
     algo, conf, _ = BASELINES[name]
     if not (conf_dir / conf).is_file():
-        raise ValueError(f"{conf_dir / conf} not found: run from the repository root or pass --conf-dir")
+        raise ValueError(f"{conf_dir / conf} not found: pass --conf-dir, the folder of the YAML files")
     args = ["--algo", algo, "--env", "sb3_usdc/Intersection-v0", "--conf-file", str(conf_dir / conf), "--seed", str(seed)]
     if steps:
         args += ["-n", str(steps)]
@@ -74,7 +90,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("name", choices=sorted(BASELINES))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--steps", type=int, default=None, help="training budget (default: the YAML's n_timesteps)")
-    parser.add_argument("--conf-dir", type=Path, default=HYPERPARAMS, help="folder of the YAML files")
+    parser.add_argument(
+        "--conf-dir", type=Path, default=HYPERPARAMS, help=f"folder of the YAML files (default: {HYPERPARAMS})"
+    )
     parser.add_argument(
         "--demonstrations", type=int, default=0, help="episodes of expert data mixed into every batch (not in the paper)"
     )
