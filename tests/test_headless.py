@@ -10,21 +10,35 @@ import pytest
 from PIL import Image, ImageSequence
 
 ROOT = Path(__file__).resolve().parents[1]
-# unset: SDL probes x11 / wayland and falls back to offscreen; "": pygame-ce reads it as "windows" (pygame.error);
+# unset: SDL probes x11 / wayland and falls back to offscreen; "": pygame reads it as "windows" (pygame.error);
 # "dummy": highway-env's viewer disables its drawing (one blank frame); "x11": no display here (pygame.error)
 DRIVERS = [None, "", "dummy", "x11"]
 RECORD = """
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from sb3_usdc.evaluate import make_test_env, record_episode
-from sb3_usdc.experts import LaneFollower
+
+
+class Ahead:
+    def predict(self, obs, deterministic=True):
+        return np.array([0.5, 0.0], dtype=np.float32), None
+
 
 env = make_test_env("right", "off", None, env_config={"duration": 2}, render_mode="rgb_array")
-outcome, executed = record_episode(LaneFollower(env), env, seed=0, path=Path(sys.argv[1]), every=2, size=200)
+outcome, executed = record_episode(Ahead(), env, seed=0, path=Path(sys.argv[1]), every=2, size=200)
 env.close()
 print(outcome, len(executed))
 """
+
+
+class Ahead:
+    """Half throttle, no steering (SB3's ``predict``): the ego drives on, so that every frame differs."""
+
+    def predict(self, obs: np.ndarray, deterministic: bool = True) -> tuple[np.ndarray, None]:
+        return np.array([0.5, 0.0], dtype=np.float32), None
 
 
 def headless_env(driver: str | None) -> dict[str, str]:
@@ -70,11 +84,10 @@ def test_record_episode_draws_headless_under_any_video_driver(tmp_path, driver):
 
 def test_record_episode_restores_sdl_videodriver(tmp_path, monkeypatch):
     from sb3_usdc.evaluate import make_test_env, record_episode
-    from sb3_usdc.experts import LaneFollower
 
     monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
     env = make_test_env("right", "off", None, env_config={"duration": 0.5}, render_mode="rgb_array")
-    record_episode(LaneFollower(env), env, seed=0, path=tmp_path / "e.gif", size=64)
+    record_episode(Ahead(), env, seed=0, path=tmp_path / "e.gif", size=64)
     env.close()
     assert os.environ["SDL_VIDEODRIVER"] == "dummy"
     assert_shows_an_episode(tmp_path / "e.gif", 6)
@@ -82,14 +95,13 @@ def test_record_episode_restores_sdl_videodriver(tmp_path, monkeypatch):
 
 def test_record_episode_refuses_blank_frames(tmp_path, monkeypatch):
     from sb3_usdc.evaluate import RenderingError, make_test_env, record_episode
-    from sb3_usdc.experts import LaneFollower
 
     monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
     env = make_test_env("right", "off", None, env_config={"duration": 0.5}, render_mode="rgb_array")
     env.reset(seed=0)
     env.render()  # highway-env's viewer made under "dummy", outside record_episode: it draws nothing
     with pytest.raises(RenderingError, match="blank frame"):
-        record_episode(LaneFollower(env), env, seed=0, path=tmp_path / "e.gif")
+        record_episode(Ahead(), env, seed=0, path=tmp_path / "e.gif")
     env.close()
     assert not (tmp_path / "e.gif").exists()
 
@@ -98,7 +110,6 @@ def test_record_episode_turns_pygame_errors_into_rendering_errors(tmp_path, monk
     import pygame
 
     from sb3_usdc.evaluate import RenderingError, make_test_env, record_episode
-    from sb3_usdc.experts import LaneFollower
 
     def no_video(*args, **kwargs):
         raise pygame.error("no video device")
@@ -106,7 +117,7 @@ def test_record_episode_turns_pygame_errors_into_rendering_errors(tmp_path, monk
     monkeypatch.setattr(pygame.display, "init", no_video)
     env = make_test_env("right", "off", None, env_config={"duration": 0.5}, render_mode="rgb_array")
     with pytest.raises(RenderingError, match="no video device"):
-        record_episode(LaneFollower(env), env, seed=0, path=tmp_path / "e.gif")
+        record_episode(Ahead(), env, seed=0, path=tmp_path / "e.gif")
     env.close()
 
 
