@@ -101,9 +101,16 @@ def evaluate_model(
     return results
 
 
+class RenderingError(RuntimeError):
+    """highway-env could not draw the environment headless (pygame failed, or the frames came out blank)."""
+
+
 def record_episode(policy: Any, env: gym.Env, seed: int, path: Path, every: int = 1, size: int = 300) -> tuple[str, list[str]]:
     """
     Run one deterministic episode in ``env`` (made with ``render_mode="rgb_array"``) and write it as an animated GIF.
+
+    Draws headless whatever ``SDL_VIDEODRIVER`` says (the environment's viewer opens on SDL's ``offscreen`` driver:
+    :func:`~sb3_usdc.envs.rendering.offscreen_video_driver`).
 
     :param policy: anything with SB3's ``predict``
     :param env: the test environment (behind the safety filter or not)
@@ -113,11 +120,17 @@ def record_episode(policy: Any, env: gym.Env, seed: int, path: Path, every: int 
     :param size: width and height of the frames (pixels)
     :return: the episode's outcome and, per step, which action was executed (``info["safety"]["executed"]`` behind
         the filter: ``rl``, ``cbf``, ...; ``rl`` without it)
+    :raises RenderingError: when pygame cannot draw, or a frame is one blank colour (no GIF is written)
     """
+    import pygame
     from PIL import Image
 
     obs, info = env.reset(seed=seed)
-    frames, executed, done = [env.render()], [], False
+    try:
+        frames = [env.render()]  # the first render() makes highway-env's viewer
+    except pygame.error as error:
+        raise RenderingError(f"pygame cannot draw the environment headless: {error}") from error
+    executed, done = [], False
     while not done:
         action, _ = policy.predict(obs, deterministic=True)
         obs, _, terminated, truncated, info = env.step(action)
@@ -125,6 +138,11 @@ def record_episode(policy: Any, env: gym.Env, seed: int, path: Path, every: int 
         executed.append(info["safety"]["executed"] if "safety" in info else "rl")
         if len(executed) % every == 0 or done:
             frames.append(env.render())
+    if any((frame == frame[0, 0]).all() for frame in frames):
+        raise RenderingError(
+            "the environment rendered a blank frame (one colour): a viewer that draws nothing, e.g. highway-env's "
+            "under SDL_VIDEODRIVER=dummy (the intersection makes its viewer on SDL's offscreen driver)"
+        )
     images = [Image.fromarray(frame).resize((size, size)) for frame in frames]
     path.parent.mkdir(parents=True, exist_ok=True)
     fps = env.unwrapped.config["policy_frequency"] / every

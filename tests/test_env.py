@@ -2,6 +2,7 @@
 
 import copy
 import importlib.metadata
+import os
 import warnings
 
 import gymnasium as gym
@@ -365,12 +366,21 @@ def test_reward_presets():
         make_env(reward_preset="literal")
 
 
-def test_render_rgb_array(monkeypatch):
-    monkeypatch.delenv("SDL_VIDEODRIVER", raising=False)  # highway-env draws nothing under the "dummy" driver
+@pytest.mark.parametrize("driver", [None, "dummy", ""])
+def test_render_rgb_array_draws_under_any_video_driver(monkeypatch, driver):
+    # highway-env alone draws nothing under "dummy" and fails under "" (read as "windows"): the env's viewer is made
+    # on SDL's offscreen driver, and SDL_VIDEODRIVER is left as it was
+    if driver is None:
+        monkeypatch.delenv("SDL_VIDEODRIVER", raising=False)
+    else:
+        monkeypatch.setenv("SDL_VIDEODRIVER", driver)
     env = gym.make(ENV_ID, render_mode="rgb_array")
     env.reset(seed=0)
     frame = env.render()
-    assert frame.shape == (600, 600, 3) and frame.std() > 0
+    assert frame.shape == (600, 600, 3) and len(np.unique(frame.reshape(-1, 3), axis=0)) > 3  # a blank frame has one colour
+    env.step(np.array([1.0, 0.0]))
+    assert not np.array_equal(env.render(), frame)
+    assert os.environ.get("SDL_VIDEODRIVER") == driver
     env.close()
 
 

@@ -28,6 +28,7 @@ from sb3_usdc.envs.junction import JunctionMap, ReferenceLine
 from sb3_usdc.envs.layout import TASKS, ObservationLayout
 from sb3_usdc.envs.measurements import Measurements, measure
 from sb3_usdc.envs.observation import IntersectionObservation
+from sb3_usdc.envs.rendering import offscreen_video_driver
 from sb3_usdc.envs.road import ARM_LENGTH, DrivableArea, IntersectionRoad, exit_arm, make_network, route_for
 from sb3_usdc.envs.scene_builder import build_scene
 from sb3_usdc.envs.traffic import JunctionIDMVehicle, JunctionTraffic
@@ -236,6 +237,13 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
     def dt(self) -> float:
         """Duration of one control step (s)."""
         return 1.0 / self.config["policy_frequency"]
+
+    def render(self) -> np.ndarray | None:
+        """highway-env's ``render``; for ``"rgb_array"`` its viewer is made headless (``rendering.py``) whatever SDL says."""
+        if self.render_mode == "rgb_array" and self.viewer is None:
+            with offscreen_video_driver():
+                return super().render()
+        return super().render()
 
     @property
     def use_fast_paths(self) -> bool:
