@@ -204,3 +204,29 @@ def test_idm_acceleration_by_hand():
     desired = 2.0 + 15.0 + 50.0 / (2 * np.sqrt(6.0))
     expected = 2.0 * (1 - 1.0) - 2.0 * (desired / 20.0) ** 2
     assert idm_acceleration(10.0, 10.0, 20.0, 5.0, 2.0, 3.0, 2.0, 1.5) == pytest.approx(expected)
+
+
+def yield_counts(share: float, seed: int = 3, steps: int = 60) -> tuple[int, int]:
+    """(vehicle-steps spent yielding, vehicles that do not yield) of a waiting ego's episode with ``yielding_share``."""
+    env = make_env(yielding_share=share, policy_frequency=10, initial_vehicle_count=14, spawn_probability=0.2)
+    env.reset(seed=seed)
+    base = env.unwrapped
+    yielding, non_yielding = 0, set()
+    for _ in range(steps):
+        env.step(np.array([-1.0, 0.0]))  # the ego brakes and waits before the box
+        others = [v for v in base.road.vehicles if v is not base.vehicle]
+        yielding += sum(base.road.traffic.is_yielding(v) for v in others)
+        non_yielding |= {id(v) for v in others if not v.yields}
+    env.close()
+    return yielding, len(non_yielding)
+
+
+def test_yielding_share_makes_vehicles_that_never_give_way():
+    yielding, non_yielding = yield_counts(1.0)
+    assert yielding > 0 and non_yielding == 0  # the default: everybody gives way where the rules say
+    yielding, non_yielding = yield_counts(0.0)
+    assert yielding == 0 and non_yielding > 0
+    with pytest.raises(ValueError, match="yielding_share must be in"):
+        make_env(yielding_share=1.5)
+    with pytest.raises(ValueError, match="needs traffic_model 'junction'"):
+        make_env(yielding_share=0.5, traffic_model="highway-env")

@@ -83,6 +83,7 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
                 "other_vehicles_type": None,  # None: the traffic model's own vehicle class
                 "yield_horizon": 2.0,  # [s] ("highway-env" traffic model only)
                 "crash_clear_time": 2.0,  # [s] crashed surrounding vehicles leave the road after this time
+                "yielding_share": 1.0,  # share of surrounding vehicles that give way at all ("junction" traffic)
                 "ego_dynamics": "kinematic",  # E23, or "dynamic" for highway-env's BicycleVehicle
                 "ego_speed_range": [5.0, 9.0],  # [m/s]
                 "ego_longitudinal_range": [60.0, 80.0],  # [m] along the 100 m incoming lane
@@ -184,14 +185,12 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
             low, high = config[key]
             if not low <= high:
                 raise ValueError(f"{key} must be [low, high] with low <= high, got {config[key]!r}")
-        if not config["acceleration_range"][0] < config["acceleration_range"][1]:
-            raise ValueError(f"acceleration_range must not be empty, got {config['acceleration_range']!r}")
-        if not config["steering_range"][0] < config["steering_range"][1]:
-            raise ValueError(f"steering_range must not be empty, got {config['steering_range']!r}")
-        if not 0.0 <= config["spawn_probability"] <= 1.0:
-            raise ValueError(f"spawn_probability must be in [0, 1], got {config['spawn_probability']!r}")
-        if not 0.0 <= config["initial_exit_share"] <= 1.0:
-            raise ValueError(f"initial_exit_share must be in [0, 1], got {config['initial_exit_share']!r}")
+        for key in ("acceleration_range", "steering_range"):
+            if not config[key][0] < config[key][1]:
+                raise ValueError(f"{key} must not be empty, got {config[key]!r}")
+        for key in ("spawn_probability", "initial_exit_share", "yielding_share"):
+            if not 0.0 <= config[key] <= 1.0:
+                raise ValueError(f"{key} must be in [0, 1], got {config[key]!r}")
         if config["initial_vehicle_count"] < 0 or config["duration"] <= 0:
             raise ValueError("initial_vehicle_count must be >= 0 and duration > 0")
         if config["reward_preset"] not in REWARD_PRESETS:
@@ -207,6 +206,8 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
         if config["traffic_model"] not in TRAFFIC_MODELS:
             valid = ", ".join(map(repr, TRAFFIC_MODELS))
             raise ValueError(f"unknown traffic_model {config['traffic_model']!r}, valid ones are {valid}")
+        if config["yielding_share"] < 1.0 and config["traffic_model"] != "junction":
+            raise ValueError("yielding_share < 1 needs traffic_model 'junction' (highway-env's road decides its yielding)")
         if not config["crash_clear_time"] >= 0.0:
             raise ValueError(f"crash_clear_time must be >= 0 (s), got {config['crash_clear_time']!r}")
         self._vehicle_type()
@@ -249,8 +250,6 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
     def use_fast_paths(self) -> bool:
         """Whether the fast paths run: config ``fast_paths`` and an installed highway-env they mirror (``fast_paths.py``)."""
         return bool(self.config["fast_paths"]) and fast_paths_available()
-
-    # ------------------------------------------------------------------ reset
 
     def _reset(self) -> None:
         fast = self.use_fast_paths
@@ -344,6 +343,8 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
         vehicle.route = list(route[start:])
         vehicle.route_key = tuple(route)
         vehicle.randomize_behavior()
+        if self.config["yielding_share"] < 1.0:  # no draw at the default: the traffic of 1.0 stays as it was
+            vehicle.yields = bool(rng.uniform() < self.config["yielding_share"])
         self.road.vehicles.append(vehicle)
         return vehicle
 
@@ -383,8 +384,6 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
             for v in self.road.vehicles
             if v in self.controlled_vehicles or not (is_leaving(v) or is_towed(v) or v.route is None)
         ]
-
-    # ------------------------------------------------------------------ step
 
     def _simulate(self, action: Action | None = None) -> None:
         """

@@ -335,7 +335,7 @@ class JunctionTraffic:
             j = int(np.argmin(gaps[i])) if n else 0
             best = (float(gaps[i, j]), float(lead_speeds[i, j])) if n and np.isfinite(gaps[i, j]) else None
             to_line = path.box_entry - STOP_LINE_GAP - (arcs[i] + Vehicle.LENGTH / 2)
-            decides = to_line <= YIELD_LOOKAHEAD and (id(vehicle) in self._yielding or not committed[i])
+            decides = vehicle.yields and to_line <= YIELD_LOOKAHEAD and (id(vehicle) in self._yielding or not committed[i])
             foe_committed = committed & (is_commanded | (speeds[i] < UNEXPECTED_SPEED))
             if decides and any(
                 (foe_committed[j] or has_right_of_way(path, arcs[i], speeds[i], paths[j], arcs[j], speeds[j]))
@@ -363,6 +363,9 @@ class JunctionIDMVehicle(IntersectionIDMVehicle):
     JAM_DISTANCE = IntersectionIDMVehicle.DISTANCE_WANTED - Vehicle.LENGTH
     MIN_SPEED = 0.0
     follows_junction_traffic = True
+    yields = True
+    """Whether it gives way at its stop line (config ``yielding_share``); one that does not still never drives into
+    what is on its path (path obstacles), the ego included."""
 
     def act(self, action: dict | str | None = None) -> None:
         """Lane keeping on the route and the IDM acceleration towards the junction leader."""
