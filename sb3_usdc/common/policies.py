@@ -112,8 +112,22 @@ class QuantileEnsembleCritic(BaseModel):
         """
         return self._ensemble_quantiles(*self._features(obs), actions, nn.Module.__call__)
 
+    def actor_forward(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
+        """
+        :meth:`forward` for the actor's loss, which trains the actor only (through ``actions``): the features are
+        computed without autograd (no graph of the features extractor is recorded, none would be used), the ensemble
+        with it. The same quantiles, and the same gradients with respect to ``actions``.
+
+        :param obs: a batch of observations
+        :param actions: a batch of (scaled) actions, shape (B, action_dim)
+        :return: quantiles, shape (B, n_critics, n_quantiles)
+        """
+        return self._ensemble_quantiles(*self._features(obs, grad=False), actions, nn.Module.__call__)
+
     @th.inference_mode()
-    def predict_quantiles(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
+    def predict_quantiles(
+        self, obs: PyTorchObs | None, actions: th.Tensor, features: tuple[th.Tensor, th.Tensor | None] | None = None
+    ) -> th.Tensor:
         """
         :meth:`forward` for inference, without autograd: the same operations on the same live parameters and buffers
         (equal results), with the ensemble MLPs run layer by layer without module dispatch
@@ -121,20 +135,39 @@ class QuantileEnsembleCritic(BaseModel):
         observation, the features (which are then also the prior's input) computed directly. Other features
         extractors (Dict observations, attention) run as in :meth:`forward`.
 
-        :param obs: a batch of observations
+        :param obs: a batch of observations (unused where ``features`` is given)
         :param actions: a batch of (scaled) actions, shape (B, action_dim)
+        :param features: :meth:`predict_features` of ``obs``, computed before with the same parameters; None computes
+            them here
         :return: quantiles, shape (B, n_critics, n_quantiles) (an inference tensor)
+        """
+        if features is None:
+            features = self.predict_features(obs)
+        return self._ensemble_quantiles(*features, actions, sequential_forward)
+
+    @th.inference_mode()
+    def predict_features(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor | None]:
+        """
+        The inputs of the ensemble for :meth:`predict_quantiles`: the features of the trainable part and the prior's
+        input observation (None without priors). Pass them back as ``features`` to evaluate more actions in the same
+        observations without running the features extractor again (the same quantiles).
+
+        :param obs: a batch of observations
+        :return: (features, flattened observation), each an inference tensor
         """
         if self._flat_features:
             features = flat_obs = obs.float().flatten(start_dim=1)
-        else:
-            features, flat_obs = self._features(obs)
-        return self._ensemble_quantiles(features, flat_obs, actions, sequential_forward)
+            return features, flat_obs
+        return self._features(obs)
 
-    def _features(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor | None]:
-        """The features of the trainable part, and the prior's input observation (None without priors)."""
+    def _features(self, obs: PyTorchObs, grad: bool = True) -> tuple[th.Tensor, th.Tensor | None]:
+        """
+        The features of the trainable part, and the prior's input observation (None without priors).
+
+        :param grad: record the features extractor's graph (where it is not the actor's)
+        """
         # Learn the features extractor using the policy loss only when it is shared (as SB3's ContinuousCritic)
-        with th.set_grad_enabled(not self.share_features_extractor):
+        with th.set_grad_enabled(grad and not self.share_features_extractor):
             features = self.extract_features(obs, self.features_extractor)
         return features, None if self.prior_net is None else self._flat_observation(obs)
 

@@ -16,11 +16,23 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.preprocessing import is_image_space
+from torch.optim.optimizer import register_optimizer_step_post_hook
 
 from sb3_usdc.common.policies import QuantileEnsemblePolicy
 from sb3_usdc.common.quantiles import cvar_weights
 
 ArrayT = TypeVar("ArrayT", th.Tensor, np.ndarray)
+
+# optimiser steps taken in this process (any optimiser): part of the key of UncertaintyEstimator's memo, because a
+# fused optimiser (the policies' default Adam) updates the parameters without incrementing their version counters
+_OPTIMIZER_STEPS = [0]
+
+
+def _count_optimizer_step(optimizer: th.optim.Optimizer, args: Any, kwargs: Any) -> None:
+    _OPTIMIZER_STEPS[0] += 1
+
+
+register_optimizer_step_post_hook(_count_optimizer_step)
 
 
 def epistemic_uncertainty(cvar: ArrayT) -> ArrayT:
@@ -237,6 +249,21 @@ class UncertaintyEstimator:
         self.cvar_weights = cvar_weights(policy.critic.n_quantiles, cvar_beta).numpy().astype(np.float64)
         space = policy.observation_space
         self._box_shape = space.shape if isinstance(space, spaces.Box) and not is_image_space(space) else None
+        self._forget()
+
+    def _forget(self) -> None:
+        """Empty the memo of :meth:`_member_statistics` (and look the critic's tensors up again)."""
+        self._critic_tensors = [*self.policy.critic.parameters(), *self.policy.critic.buffers()]
+        # (observation key, the critic's inputs for it, {scaled action bytes: (cvar, sigma_eu, sigma_au)})
+        self._memo: tuple[tuple, tuple[th.Tensor, th.Tensor | None], dict[bytes, tuple[np.ndarray, ...]]] | None = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickled without the memo (the unpickled copy's tensors are new objects, with their own version counters)."""
+        return {key: value for key, value in self.__dict__.items() if key not in ("_critic_tensors", "_memo")}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._forget()
 
     def _obs_tensor(self, observations: Any) -> th.Tensor | dict[str, th.Tensor]:
         """
@@ -248,15 +275,9 @@ class UncertaintyEstimator:
             return th.as_tensor(observations, device=self.device)
         return self.policy.obs_to_tensor(observations)[0]
 
-    def quantiles(self, observations: Any, actions: np.ndarray) -> th.Tensor:
+    def _critic_inputs(self, observations: Any, actions: np.ndarray) -> tuple[th.Tensor | dict[str, th.Tensor], np.ndarray]:
         """
-        Per-member quantiles for a batch of observations and env-space actions (an inference tensor: no autograd).
-
-        :param observations: a batch of observations (as a VecEnv returns them)
-        :param actions: env-space actions, shape (K, action_dim)
-        :return: shape (K, n_critics, n_quantiles)
-        :raises ValueError: for actions not shaped (K, action_dim), a batch of observations that is not K long, or a
-            NaN / inf in either (the critics would answer NaN, and sigma_JU with them)
+        The observations as the critic takes them and the scaled actions (numpy), after the checks of :meth:`quantiles`.
         """
         actions = np.asarray(actions)
         shape = self.policy.action_space.shape
@@ -270,20 +291,70 @@ class UncertaintyEstimator:
         batch = {len(value) for value in (obs_tensor.values() if isinstance(obs_tensor, dict) else [obs_tensor])}
         if batch != {len(actions)}:
             raise ValueError(f"{len(actions)} actions need a batch of {len(actions)} observations, got {sorted(batch)}")
-        scaled = th.as_tensor(critic_actions(self.policy, actions), device=self.device, dtype=th.float32)
-        return self.policy.critic.predict_quantiles(obs_tensor, scaled)
+        return obs_tensor, critic_actions(self.policy, actions)
+
+    def _scaled_tensor(self, scaled: np.ndarray) -> th.Tensor:
+        return th.as_tensor(scaled, device=self.device, dtype=th.float32)
+
+    def quantiles(self, observations: Any, actions: np.ndarray) -> th.Tensor:
+        """
+        Per-member quantiles for a batch of observations and env-space actions (an inference tensor: no autograd).
+
+        :param observations: a batch of observations (as a VecEnv returns them)
+        :param actions: env-space actions, shape (K, action_dim)
+        :return: shape (K, n_critics, n_quantiles)
+        :raises ValueError: for actions not shaped (K, action_dim), a batch of observations that is not K long, or a
+            NaN / inf in either (the critics would answer NaN, and sigma_JU with them)
+        """
+        obs_tensor, scaled = self._critic_inputs(observations, actions)
+        return self.policy.critic.predict_quantiles(obs_tensor, self._scaled_tensor(scaled))
+
+    def _statistics(self, quantiles: th.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per-member CVaR (E15, with the weights of ``__init__``), sigma_EU and sigma_AU of quantiles (K, N, N_q)."""
+        quantiles = quantiles.cpu().numpy().astype(np.float64)
+        cvar = quantiles @ self.cvar_weights
+        return cvar, epistemic_uncertainty(cvar), aleatoric_uncertainty(quantiles)
+
+    def _member_statistics(self, observations: Any, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """
+        :meth:`_statistics` of the critic's quantiles of K (observation, action) pairs.
+
+        One plain Box observation (K = 1, the filter's and ``USDC._store_transition``'s calls) is memoised while the
+        critic's parameters and buffers are unchanged: while no optimiser of this process has taken a step and the
+        version counters of the critic's tensors (which in-place updates such as ``load_state_dict`` increment) are
+        the same. Memoised are its features, so that the vote's ``u_CBF`` runs only the ensemble heads after
+        ``u_RL``, and each action's statistics, so that the executed action, which the filter evaluated already, is
+        not evaluated again by ``_store_transition``. The same operations on the same inputs: the same numbers. (An
+        edit through ``tensor.data`` bypasses the version counters: build a new estimator after one.)
+        """
+        obs_tensor, scaled = self._critic_inputs(observations, actions)
+        critic = self.policy.critic
+        if len(scaled) != 1 or not isinstance(obs_tensor, th.Tensor) or self._box_shape is None:
+            return self._statistics(critic.predict_quantiles(obs_tensor, self._scaled_tensor(scaled)))
+        observations = np.asarray(observations)
+        key = (
+            critic.training,
+            _OPTIMIZER_STEPS[0],
+            tuple(tensor._version for tensor in self._critic_tensors),
+            observations.dtype.str,
+            observations.tobytes(),
+        )
+        if self._memo is None or self._memo[0] != key:
+            self._memo = (key, critic.predict_features(obs_tensor), {})
+        _, features, rows = self._memo
+        action_key = scaled.tobytes()
+        if action_key not in rows:
+            rows[action_key] = self._statistics(critic.predict_quantiles(None, self._scaled_tensor(scaled), features))
+        return rows[action_key]
 
     def evaluate_batch(self, observations: Any, actions: np.ndarray) -> UncertaintyEstimate:
         """Uncertainty of K (observation, action) pairs given as a batch of K observations and K actions."""
-        quantiles = self.quantiles(observations, actions).cpu().numpy().astype(np.float64)
-        cvar = quantiles @ self.cvar_weights  # member_cvar (E15) with the weights of __init__
-        sigma_eu = epistemic_uncertainty(cvar)
-        sigma_au = aleatoric_uncertainty(quantiles)
+        cvar, sigma_eu, sigma_au = self._member_statistics(observations, actions)
         sigma_ju = self.tracker.joint(sigma_au, sigma_eu)
         return UncertaintyEstimate(
-            cvar=cvar,
-            sigma_eu=sigma_eu,
-            sigma_au=sigma_au,
+            cvar=cvar.copy(),
+            sigma_eu=sigma_eu.copy(),
+            sigma_au=sigma_au.copy(),
             sigma_ju=sigma_ju,
             ju_percentile=self.tracker.ju.percentile(sigma_ju),
         )

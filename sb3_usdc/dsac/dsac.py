@@ -6,6 +6,7 @@ from __future__ import annotations
 import io
 import pathlib
 import warnings
+from collections.abc import Iterable
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -14,7 +15,6 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, ReplayBufferSamples, Schedule
-from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.sac import SAC
 
 from sb3_usdc.common.buffers import BootstrapMasksMixin
@@ -25,6 +25,25 @@ from sb3_usdc.dsac.policies import AttentionPolicy, CnnPolicy, MlpPolicy, MultiI
 from sb3_usdc.safety.callbacks import check_filter_estimators
 
 SelfDSAC = TypeVar("SelfDSAC", bound="DSAC")
+
+
+def polyak_update(params: Iterable[th.Tensor], target_params: Iterable[th.Tensor], tau: float) -> None:
+    """
+    SB3's ``polyak_update`` (``target = (1 - tau) * target + tau * param``) in two ``torch._foreach_*`` calls instead of
+    two operations per tensor from Python: the same element-wise operations, the same numbers.
+
+    :param params: parameters to use to update the target parameters
+    :param target_params: parameters to update
+    :param tau: the soft update coefficient, in [0, 1]
+    """
+    with th.no_grad():
+        targets = [target.data for target in target_params]
+        sources = [param.data for param in params]
+        if len(targets) != len(sources):
+            raise ValueError(f"polyak_update: {len(sources)} parameters for {len(targets)} target parameters")
+        if targets:
+            th._foreach_mul_(targets, 1 - tau)
+            th._foreach_add_(targets, sources, alpha=tau)
 
 
 class DSAC(SAC):
@@ -262,7 +281,7 @@ class DSAC(SAC):
             self.critic.optimizer.step()
 
             # Actor: maximise the critics' value of the policy's action, with entropy bonus (E7, E19)
-            quantiles_pi = self.critic(replay_data.observations, actions_pi)
+            quantiles_pi = self.critic.actor_forward(replay_data.observations, actions_pi)
             actor_loss = (ent_coef * log_prob.squeeze(-1) - self._actor_value(quantiles_pi)).mean()
             actor_losses.append(actor_loss.item())
             if gradient_step == gradient_steps - 1:

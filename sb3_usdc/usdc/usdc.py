@@ -156,6 +156,7 @@ class USDC(DSAC):
         self.target_mode = target_mode
         self.store_executed_action = store_executed_action
         self.uncertainty_tracker = UncertaintyTracker(self.uncertainty_buffer_size)
+        self._live_estimator: UncertaintyEstimator | None = None  # uncertainty_estimator(copy=False), not saved
         replay_buffer_kwargs = dict(replay_buffer_kwargs or {})
         replay_buffer_kwargs.update(n_critics=n_critics, bootstrap_prob=self.bootstrap_prob)
         super().__init__(
@@ -235,11 +236,21 @@ class USDC(DSAC):
         """
         The object the safety filter calls to evaluate candidate actions (per-member CVaR, sigma_EU/AU/JU, percentile).
 
-        :param copy: ``False``: live view of this model (same process, e.g. ``DummyVecEnv``); ``True``: a CPU
-            snapshot of the policy and of the running buffers that can be pickled into ``SubprocVecEnv`` workers
+        :param copy: ``False``: live view of this model (same process, e.g. ``DummyVecEnv``), the same object on every
+            call while the policy, the running buffers and ``cvar_beta`` are the same (so that the evaluation of the
+            executed action by the filter is the one ``_store_transition`` reuses); ``True``: a CPU snapshot of the
+            policy and of the running buffers that can be pickled into ``SubprocVecEnv`` workers
         """
         if not copy:
-            return UncertaintyEstimator(self.policy, self.uncertainty_tracker, self.cvar_beta)
+            live = self._live_estimator
+            if live is None or (live.policy, live.tracker, live.cvar_beta, live.device) != (
+                self.policy,
+                self.uncertainty_tracker,
+                self.cvar_beta,
+                self.policy.device,
+            ):
+                live = self._live_estimator = UncertaintyEstimator(self.policy, self.uncertainty_tracker, self.cvar_beta)
+            return live
         policy = type(self.policy)(**self.policy._get_constructor_parameters())
         policy.load_state_dict(self.policy.state_dict())
         policy.set_training_mode(False)
@@ -267,6 +278,9 @@ class USDC(DSAC):
         if actions.ndim not in (len(shape), len(shape) + 1) or actions.shape[actions.ndim - len(shape) :] != shape:
             raise ValueError(f"actions must have shape {shape} or (K, *{shape}) for K observations, got {actions.shape}")
         return self.uncertainty_estimator().evaluate_batch(observation, actions.reshape(-1, *shape))
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "_live_estimator"]
 
     def _store_transition(
         self,
