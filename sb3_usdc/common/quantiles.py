@@ -76,18 +76,22 @@ class _PairwiseQuantileHuber(th.autograd.Function):
         rows = batch_size
         if current.device.type == "cpu":
             rows = max(1, _CHUNK_ELEMENTS * th.get_num_threads() // (n_members * n_current * n_target))
+        rows = min(rows, batch_size)
+        # the chunk's four pairwise temporaries, allocated once for all chunks (the same operations, written with out=)
+        buffers = current.new_empty(4, rows, n_members, n_current, n_target)
         for start in range(0, batch_size, rows):
             chunk = slice(start, start + rows)
+            delta, clipped, weighted, negative = buffers[:, : min(rows, batch_size - start)].unbind(0)
             # delta_ij = target_i - current_j (E3, E17): shape (rows, N, N_q current, N_q' target)
-            delta = target[chunk].unsqueeze(-2) - current[chunk].unsqueeze(-1)
-            clipped = delta.clamp(-kappa, kappa)
+            th.sub(target[chunk].unsqueeze(-2), current[chunk].unsqueeze(-1), out=delta)
+            th.clamp(delta, -kappa, kappa, out=clipped)
             # |tau_hat_j - 1{delta_ij < 0}| * clipped (E5): the Huber gradient times its quantile weight
-            weighted = (clipped * taus).addcmul_(delta.clamp(-kappa, 0.0), negative_weights)
+            th.mul(clipped, taus, out=weighted).addcmul_(th.clamp(delta, -kappa, 0.0, out=negative), negative_weights)
             if grad is not None:
                 # d huber / d delta = clipped / kappa, d delta / d current = -1 (scaled below)
-                grad[chunk] = weighted.sum(dim=-1)
+                th.sum(weighted, dim=-1, out=grad[chunk])
             # weight * Huber L_kappa (E5-E6), times kappa: weighted * (delta - clipped / 2), summed over j and i (E4, E18)
-            loss[chunk] = delta.sub_(clipped, alpha=0.5).mul_(weighted).sum(dim=(-2, -1))
+            th.sum(delta.sub_(clipped, alpha=0.5).mul_(weighted), dim=(-2, -1), out=loss[chunk])
         # (tau_{i+1} - tau_i) = 1 / N_q' over target quantiles i; E5 divides the Huber loss by kappa
         scale = kappa * n_target
         if grad is not None:
