@@ -3,11 +3,12 @@ Where a ``learn()`` step's time goes: USDC with its AttentionPolicy on the inter
 
 Each configuration collects ``--warmup`` random steps (``learning_starts``, not timed), then runs ``learn()`` for
 ``--steps`` steps at one gradient update per step with manual timers around the parts of a step (each timer counts
-its own time only: time inside a nested timer goes to the nested one). On the action path: the policy acting,
-the environment's own step, the scene, the filter's rows, its QP ladder (and the solves within it), the critic calls
-(``QuantileEnsembleCritic.predict_quantiles``, counted), the numpy uncertainty maths, the running buffers and the replay
-``add``; in the update: replay sampling, the actor's and the critics' forward passes, the quantile loss, the backward
-passes, the optimisers, the target update; "rest" is what no timer covers (SB3's loop, logging, callbacks).
+its own time only: time inside a nested timer goes to the nested one). On the action path: the policy acting, the
+environment's own step, the scene, the filter's rows, its QP ladder (and the solves within it), the critic calls
+(``QuantileEnsembleCritic.predict_quantiles`` and ``predict_features``, counted), the numpy uncertainty maths, the
+running buffers and the replay ``add``; in the update: replay sampling, the actor's and the critics' forward passes,
+the quantile loss, the backward passes, the optimisers, the target update; "rest" is what no timer covers (SB3's loop,
+logging, callbacks).
 
 One torch thread. ``--clock cpu`` (default) times the process's CPU time: on a shared machine this is the time the
 step itself took. The script runs on any version of the package that has the timed functions (pass the code to
@@ -82,6 +83,7 @@ class Timers:
 # (owner, attribute, label) patched for the whole run (classes and modules)
 GLOBAL_PATCHES = [
     (QuantileEnsembleCritic, "predict_quantiles", "critic calls (action path)"),
+    (QuantileEnsembleCritic, "predict_features", "critic extractor (action path)"),
     (UncertaintyEstimator, "evaluate_batch", "uncertainty maths (numpy)"),
     (UncertaintyTracker, "update", "uncertainty tracking"),
     (HOCBFSafetyFilter, "action", "filter (rest)"),
@@ -93,6 +95,7 @@ GLOBAL_PATCHES = [
     (dsac_module, "polyak_update", "target update"),
     (th.Tensor, "backward", "backward"),
 ]
+COUNTED = ["critic calls (action path)", "critic extractor (action path)"]
 LABELS = [
     "environment step",
     "scene",
@@ -102,6 +105,7 @@ LABELS = [
     "filter (rest)",
     "policy acting",
     "critic calls (action path)",
+    "critic extractor (action path)",
     "uncertainty maths (numpy)",
     "uncertainty tracking",
     "replay add",
@@ -134,6 +138,7 @@ def profile(with_filter: bool, steps: int, warmup: int, timers: Timers) -> tuple
     timers.patch(model.replay_buffer, "sample", "replay sampling")
     timers.patch(model.actor, "action_log_prob", "actor forward")
     timers.patch(model.critic, "forward", "critic forward")
+    timers.patch(model.critic, "actor_forward", "critic forward")  # the actor step's (before: forward)
     timers.patch(model.critic_target, "forward", "target critic forward")
     for optimizer in (model.actor.optimizer, model.critic.optimizer, model.ent_coef_optimizer):
         timers.patch(optimizer, "step", "optimiser")
@@ -160,10 +165,10 @@ def main() -> None:
     timers = Timers(CLOCKS[args.clock])
     for owner, name, label in GLOBAL_PATCHES:
         timers.patch(owner, name, label)
-    results, critic_calls = {}, {}
+    results, calls = {}, {}
     for with_filter in (False, True):
         results[with_filter] = profile(with_filter, args.steps, args.warmup, timers)
-        critic_calls[with_filter] = timers.calls["critic calls (action path)"] / args.steps
+        calls[with_filter] = {label: timers.calls[label] / args.steps for label in COUNTED}
     print(f"\nUSDC AttentionPolicy, {args.steps} learn() steps at 1 update per step, 1 thread, {args.clock} clock")
     print("\n| part of a learn() step | no filter: ms / step | share | filter (usdc): ms / step | share |")
     print("|---|---|---|---|---|")
@@ -177,7 +182,12 @@ def main() -> None:
     totals = [results[flag][0] for flag in (False, True)]
     print(f"| **total** | {1e3 * totals[0] / args.steps:.2f} | | {1e3 * totals[1] / args.steps:.2f} | |")
     print(f"| steps/s | {args.steps / totals[0]:.1f} | | {args.steps / totals[1]:.1f} | |")
-    print(f"| critic calls per step (action path) | {critic_calls[False]:.2f} | | {critic_calls[True]:.2f} | |")
+    for label in COUNTED:
+        print(f"| {label}: calls per step | {calls[False][label]:.2f} | | {calls[True][label]:.2f} | |")
+    print(
+        "\n`predict_quantiles` (critic calls) runs the features extractor itself (before issue 22: always), unless it is"
+        " given the features of a `predict_features` call (critic extractor), which is then timed apart."
+    )
 
 
 if __name__ == "__main__":

@@ -122,7 +122,9 @@ class QuantileEnsembleCritic(BaseModel):
         :param actions: a batch of (scaled) actions, shape (B, action_dim)
         :return: quantiles, shape (B, n_critics, n_quantiles)
         """
-        return self._ensemble_quantiles(*self._features(obs, grad=False), actions, nn.Module.__call__)
+        with th.no_grad():
+            features, flat_obs = self._features(obs)
+        return self._ensemble_quantiles(features, flat_obs, actions, nn.Module.__call__)
 
     @th.inference_mode()
     def predict_quantiles(
@@ -160,14 +162,15 @@ class QuantileEnsembleCritic(BaseModel):
             return features, flat_obs
         return self._features(obs)
 
-    def _features(self, obs: PyTorchObs, grad: bool = True) -> tuple[th.Tensor, th.Tensor | None]:
+    def _features(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor | None]:
         """
         The features of the trainable part, and the prior's input observation (None without priors).
 
-        :param grad: record the features extractor's graph (where it is not the actor's)
+        Under ``no_grad`` (the target critic, :meth:`actor_forward`) no graph of the features extractor is recorded:
+        SB3's ``ContinuousCritic`` enables autograd for it whatever the caller's mode, and the graph is never used.
         """
         # Learn the features extractor using the policy loss only when it is shared (as SB3's ContinuousCritic)
-        with th.set_grad_enabled(grad and not self.share_features_extractor):
+        with th.set_grad_enabled(th.is_grad_enabled() and not self.share_features_extractor):
             features = self.extract_features(obs, self.features_extractor)
         return features, None if self.prior_net is None else self._flat_observation(obs)
 
