@@ -9,7 +9,8 @@ Problems (scene, u_RL, sigma) come from two sources:
   one (a policy that knows nothing);
 * **synthetic scenes**: :func:`~sb3_usdc.safety.synthetic.random_scenes` with uniform random actions.
 
-Each problem is solved by ``SafetyFilter.solve`` with both back-ends (``"fast"``, ``"cvxpy"``), for both row sets
+Each problem is solved by ``SafetyFilter.solve`` with every back-end (``"fast"`` against ``"cvxpy"``, and ``"daqp"``
+against ``"fast"``), for both row sets
 (``"paper"``, ``"path"``) and two margins: ``direct`` (``sigma = 0``, the Dir-CBF margin ``W(0)``) and ``usdc``
 (``W`` of a percentile ``p`` drawn uniformly in [0, 1], the wrapper's default ``margin_signal``, with ``margin_gain``
 1 and 20: the larger gain sends more problems to the ``relaxed`` stage). Agreement means the same ladder stage, the
@@ -192,6 +193,8 @@ def fuzz(problems: list[tuple[Scene, np.ndarray, str]], seed: int = 0) -> dict[s
                 fast, reference = out["fast"], out["cvxpy"]
                 same = fast.stage == reference.stage and executed_label(fast) == executed_label(reference)
                 counts[f"{source}:agree"] += same
+                daqp = out["daqp"]  # the C back-end against the exact one it stands in for
+                counts[f"{source}:daqp:agree"] += daqp.stage == fast.stage and executed_label(daqp) == executed_label(fast)
                 if same:
                     max_action_diff = max(max_action_diff, float(np.max(np.abs(fast.action - reference.action))))
                 elif len(disagreements) < 20:
@@ -223,7 +226,8 @@ def fuzz(problems: list[tuple[Scene, np.ndarray, str]], seed: int = 0) -> dict[s
                 f"{key:22s} agree real {counts['real:agree']}/{real} ({100 * results[key]['agreement_real']:.3f} %), "
                 f"synthetic {counts['synthetic:agree']}/{synth}; raw soft u_RL (real, fast/cvxpy) "
                 f"{counts['real:fast:raw_soft']}/{counts['real:cvxpy:raw_soft']} "
-                f"({100 * results[key]['raw_soft_real']:.3f} %); max |du| {max_action_diff:.1e}; "
+                f"({100 * results[key]['raw_soft_real']:.3f} %); max |du| {max_action_diff:.1e}; daqp = fast "
+                f"{counts['real:daqp:agree']}/{real} real, {counts['synthetic:daqp:agree']}/{synth} synthetic; "
                 f"{time.perf_counter() - start:.0f} s",
                 flush=True,
             )

@@ -7,11 +7,12 @@ Python floats. Problems are built as ``qp_latency`` of ``benchmarks/filter_speed
 synthetic and intersection scenes, for two RL actions per scene (full throttle straight, as there, and a random
 one), keeping those where the rows bind. Every problem is solved ``--repeats`` times by each back-end, the two
 interleaved (alternating which goes first). Prints Markdown tables: wall-clock p50/p99 per solve by kind of problem
-(the new back-end's outcome), and the agreement of the two.
+(the new back-end's outcome), and the agreement of the two. ``--pair daqp`` times ``ExactQP`` ("before") against
+:class:`~sb3_usdc.safety.daqp_backend.DaqpQP` ("after", DAQP in C) instead.
 
 Usage::
 
-    OMP_NUM_THREADS=1 python benchmarks/qp_speed.py --scenes 300 --repeats 20
+    OMP_NUM_THREADS=1 python benchmarks/qp_speed.py --scenes 300 --repeats 20 [--pair daqp]
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from filter_speed import binding_problem, env_scenes
 
 from sb3_usdc.safety import SafetyFilter
 from sb3_usdc.safety.constraints import select_pairs
+from sb3_usdc.safety.daqp_backend import DaqpQP
 from sb3_usdc.safety.qp import FEASIBILITY_TOL, ExactQP, QPSolution
 from sb3_usdc.safety.synthetic import random_scenes
 from sb3_usdc.scene import Scene
@@ -110,12 +112,19 @@ def kind(solution: QPSolution) -> str:
     return f"infeasible, {solution.raw_status}"
 
 
-def compare(problems: list[Problem], repeats: int) -> tuple[dict[str, tuple[list[float], list[float], int]], float, int]:
+#: ``--pair``: the back-ends timed as "before" and "after"
+PAIRS = {"enumeration": (EnumerationQP, ExactQP), "daqp": (ExactQP, DaqpQP)}
+
+
+def compare(
+    problems: list[Problem], repeats: int, pair: str = "enumeration"
+) -> tuple[dict[str, tuple[list[float], list[float], int]], float, int]:
     """
-    Wall-clock seconds per solve of both back-ends by kind of problem (and all feasible / all infeasible ones),
-    interleaved; the largest ``|u_new - u_old|`` where both are optimal, and the number of status disagreements.
+    Wall-clock seconds per solve of both back-ends of ``PAIRS[pair]`` by kind of problem (and all feasible / all
+    infeasible ones), interleaved; the largest ``|u_new - u_old|`` where both are optimal, and the number of status
+    disagreements.
     """
-    before, after = EnumerationQP(), ExactQP()
+    before, after = (backend() for backend in PAIRS[pair])
     times: dict[str, tuple[list[float], list[float], int]] = {}
     max_difference, disagreements = 0.0, 0
     for problem in problems:
@@ -145,6 +154,7 @@ def main() -> None:
     parser.add_argument("--scenes", type=int, default=300, help="scenes of each kind")
     parser.add_argument("--repeats", type=int, default=20, help="timed solves per problem and back-end")
     parser.add_argument("--no-env", action="store_true", help="synthetic scenes only")
+    parser.add_argument("--pair", choices=list(PAIRS), default="enumeration", help="before / after back-ends")
     args = parser.parse_args()
     th.set_num_threads(1)
     rng = np.random.default_rng(0)
@@ -162,7 +172,7 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|")
     agreement = []
     for source, source_problems in problems.items():
-        times, max_difference, disagreements = compare(source_problems, args.repeats)
+        times, max_difference, disagreements = compare(source_problems, args.repeats, args.pair)
         for key in sorted(times, key=lambda k: (not k.endswith(", all"), k)):
             old, new, count = times[key]
             old_p50, old_p99 = np.percentile(old, [50, 99]) * 1e6

@@ -2,6 +2,7 @@
 
 from sb3_usdc.safety.callbacks import SafetyFilterCallback, attach_model, find_safety_filter
 from sb3_usdc.safety.cvxpy_backend import CvxpyQP
+from sb3_usdc.safety.daqp_backend import DaqpQP
 from sb3_usdc.safety.filter import FilterResult, SafetyFilter, critic_vote, uncertainty_margin
 from sb3_usdc.safety.qp import ExactQP, ExactSoftQP
 from sb3_usdc.safety.wrapper import HOCBFSafetyFilter, SafetyReport
@@ -9,6 +10,7 @@ from sb3_usdc.scene import Scene
 
 __all__ = [
     "CvxpyQP",
+    "DaqpQP",
     "ExactQP",
     "ExactSoftQP",
     "FilterResult",

@@ -126,7 +126,9 @@ class SafetyFilter:
     :param constant_velocity: predict obstacles at constant velocity in ``h_dot``, ``h_ddot`` (False: static)
     :param road_model: road rows as ``"half_plane"`` barriers (default) or E24's fixed ``"point"``
         (:func:`~sb3_usdc.safety.constraints.barrier_derivatives`)
-    :param backend: hard-QP back-end, ``"fast"`` (exact dual active set, plain Python) or ``"cvxpy"`` (Clarabel)
+    :param backend: hard-QP back-end, ``"fast"`` (exact dual active set, plain Python), ``"cvxpy"`` (Clarabel) or
+        ``"daqp"`` (DAQP, a dual active set in C: feasible problems in about half the time of ``"fast"``,
+        ``benchmarks/RESULTS.md``)
     :param n_linearizations: most linearisations of the rows per hard stage: the first around the clipped ``u_RL``,
         each further one around the previous solution where that breaks the exact TTCBF condition (offset circles);
         a stage whose last solution still breaks it is passed over (1: no re-linearisation)

@@ -16,8 +16,8 @@ returned because a solve failed):
    the acceleration between ``a_min`` and that of ``u_RL`` and the steering fixed: that of ``u_RL`` if the clipped
    ``u_RL`` meets the road rows, else the solution of the hard QP of the road rows alone (the nearest steering,
    within the lateral-acceleration limits, that keeps the ego on the road; u_RL's if that QP fails). Solved exactly
-   in one variable for ``"fast"`` (:class:`~sb3_usdc.safety.qp.ExactSoftQP`), by the cvxpy problem (Clarabel) for
-   ``"cvxpy"``. The solution is accepted only if its soft objective is no worse than that of the two ends of its
+   in one variable for ``"fast"`` and ``"daqp"`` (:class:`~sb3_usdc.safety.qp.ExactSoftQP`), by the cvxpy problem
+   (Clarabel) for ``"cvxpy"``. The solution is accepted only if its soft objective is no worse than that of the two ends of its
    acceleration range (a certificate against solvers that report success with a wrong point), and replaced by an
    end of that range where the end is no worse. Where that end is ``u_RL`` itself (the violated rows are ones braking
    makes worse or cannot change, or ``u_RL`` already brakes fully), ``u_RL`` is returned as it is:
@@ -37,10 +37,12 @@ import numpy as np
 
 from sb3_usdc.safety.constraints import TTCBFRows, normalize_rows, row_violation
 from sb3_usdc.safety.cvxpy_backend import CvxpyQP
+from sb3_usdc.safety.daqp_backend import DaqpQP
 from sb3_usdc.safety.qp import FEASIBILITY_TOL, ExactQP, ExactSoftQP, QPSolution
 
-BACKENDS = ("fast", "cvxpy")
-"""The hard-QP back-ends: the exact dual active set (plain Python) and cvxpy with Clarabel."""
+BACKENDS = ("fast", "cvxpy", "daqp")
+"""The hard-QP back-ends: the exact dual active set (plain Python), cvxpy with Clarabel, and DAQP (a dual active set in
+C)."""
 SOFT_STEERINGS = ("road", "rl")
 STAGES = ("none", "hard", "relaxed", "soft", "emergency")
 LEAST_VIOLATION_SPEED = 1.0
@@ -77,11 +79,11 @@ def least_violation_steering(
     return float(points[least][np.argmin(np.abs(points[least] - preferred))])
 
 
-def make_backend(name: str, n_rows: int, soft_penalty: float = 100.0) -> ExactQP | CvxpyQP:
+def make_backend(name: str, n_rows: int, soft_penalty: float = 100.0) -> ExactQP | CvxpyQP | DaqpQP:
     """
     The hard-QP back-end called ``name`` (one of :data:`BACKENDS`).
 
-    :param name: ``"fast"`` or ``"cvxpy"``
+    :param name: ``"fast"``, ``"cvxpy"`` or ``"daqp"``
     :param n_rows: most rows of a problem (the cvxpy problems are built for this size)
     :param soft_penalty: ``rho`` of the soft problem (cvxpy's soft stage)
     :raises ValueError: for an unknown name
@@ -90,6 +92,8 @@ def make_backend(name: str, n_rows: int, soft_penalty: float = 100.0) -> ExactQP
         return ExactQP()
     if name == "cvxpy":
         return CvxpyQP(n_rows, soft_penalty)
+    if name == "daqp":
+        return DaqpQP()
     raise ValueError(f"Unknown QP back-end {name!r}, expected one of {BACKENDS}")
 
 
@@ -199,7 +203,9 @@ class InfeasibilityLadder:
     :param tol: acceptance tolerance on normalised rows and on the box
     """
 
-    def __init__(self, backend: ExactQP | CvxpyQP, n_linearizations: int, soft_penalty: float, soft_steering: str, tol: float):
+    def __init__(
+        self, backend: ExactQP | CvxpyQP | DaqpQP, n_linearizations: int, soft_penalty: float, soft_steering: str, tol: float
+    ):
         self.backend = backend
         # the soft stage: the cvxpy problem for the reference back-end, the exact one-variable solver otherwise
         self.soft_backend = backend if isinstance(backend, CvxpyQP) else ExactSoftQP(soft_penalty)
