@@ -485,6 +485,8 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
             goal = sum(self.road.network.get_lane(index).length for index in line_route[:2]) + self.config["arrival_distance"]
             self.reference_lines.append(ReferenceLine(self.road.network, line_route, goal))
         self.exit_arm = exit_arm(EGO_ARM, self.task)
+        # The traffic density of an episode is fixed at its reset: a configure() during an episode takes effect at the next
+        self._spawn_probability = 1.0 - (1.0 - self.config["spawn_probability"]) ** (5.0 / self.config["policy_frequency"])
 
         for _ in range(self.config["initial_vehicle_count"]):
             on_exit = bool(rng.uniform() < self.config["initial_exit_share"])
@@ -586,8 +588,7 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
         self.previous_action = self.action_type.last_action
         self._action_change = self.previous_action - previous
         self._clear_vehicles()
-        spawn_probability = 1.0 - (1.0 - self.config["spawn_probability"]) ** (5.0 / self.config["policy_frequency"])
-        if self.np_random.uniform() < spawn_probability:
+        if self.np_random.uniform() < self._spawn_probability:
             self._spawn_vehicle((0.0, 10.0))
         self._measurements = self._measure()
 
