@@ -2,8 +2,8 @@
 End-to-end behaviour hashes: the same seeds must give the same observations, rewards, infos, filter outputs and
 training losses after a refactoring (issue 21, "behaviour bit-identical").
 
-Each case runs a short episode (or a short ``learn()``) and hashes every number it produces, rounded to 9 significant
-digits so that a last-bit difference of another CPU's vector kernels does not count (CI runs on this machine's kind).
+Each case runs a short episode (or a short ``learn()``) and hashes every number it produces, rounded to 8 decimals so
+that a last-bit difference of another CPU's vector kernels does not count (CI runs on this machine's kind).
 A deliberate behaviour change regenerates the table: ``python tests/test_golden_behaviour.py`` prints it.
 """
 
@@ -38,7 +38,7 @@ TRAINING_DIGESTS = {"usdc-attention-filter": "23298baa504f70a8", "dsac-mlp": "28
 
 
 class _Digest:
-    """sha256 of a stream of numbers (rounded to 9 significant digits), strings and keys."""
+    """sha256 of a stream of numbers (printed with 8 decimals), strings and keys."""
 
     def __init__(self) -> None:
         self._hash = hashlib.sha256()
