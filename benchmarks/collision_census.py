@@ -158,11 +158,13 @@ def stage_severity(stage: str) -> int:
 
 
 def row_vehicles(env) -> set[int]:
-    """``id`` of every surrounding vehicle that has a path row in the filter's scene of this step."""
+    """``id`` of every surrounding vehicle that has a path row (braking or clearing) in the filter's scene of this step."""
     base = env.unwrapped
     ego, others = base.vehicle, base.measurements.others
     near = [v for v in others if np.linalg.norm(v.position - ego.position) < base.config["perception_distance"]]
-    _, _, circles = env.safety_filter.path_rows.barriers(base.scene())
+    scene, rows = base.scene(), env.safety_filter.path_rows
+    projection = rows.project(scene)
+    circles = np.concatenate([rows.barriers(scene, projection)[2], rows.clearing(scene, projection)[2]])
     return {id(near[i // 3]) for i in circles}
 
 

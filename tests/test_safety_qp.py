@@ -422,6 +422,8 @@ def linear_ladder(
     statuses: list | None = None,
     speed: float = 8.0,
     lane: np.ndarray | None = None,
+    clearing: np.ndarray | None = None,
+    contact_time=None,
 ) -> StageOutcome:
     """
     The ladder on rows that are linear in u, ``g_i(u) = A_i u - b_i`` (no margin), over the box LOW, HIGH; ``lane``
@@ -429,9 +431,10 @@ def linear_ladder(
     """
     rows = TTCBFRows(h=np.ones(len(rhs)), coefficients=np.column_stack([-rhs, matrix, np.zeros((len(rhs), 2))]))
     lane = np.zeros(len(rhs), dtype=bool) if lane is None else lane
+    clearing = np.zeros(len(rhs), dtype=bool) if clearing is None else clearing
     problem = LadderProblem(
-        rows=rows, linear=LinearRows.around(rows, target), road=road, lane=lane, low=LOW, high=HIGH, target=target,
-        w_full=0.0, w_plain=0.0, speed=speed,
+        rows=rows, linear=LinearRows.around(rows, target), road=road, lane=lane, clearing=clearing, low=LOW, high=HIGH,
+        target=target, w_full=0.0, w_plain=0.0, speed=speed, contact_time=contact_time,
     )  # fmt: skip
     log = SolveLog()
     outcome = flt.ladder.run(problem, log)

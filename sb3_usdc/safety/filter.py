@@ -8,7 +8,9 @@ The infeasibility ladder that settles on ``u_CBF`` when ``u_RL`` breaks a row is
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
@@ -195,7 +197,8 @@ class SafetyFilter:
         self.road_model = road_model
         self.backend_name = backend
         self.n_linearizations = n_linearizations
-        self.n_rows = 3 * n_obstacles + n_boundary if constraints == "paper" else self.path_rows.n_rows + n_boundary + 6
+        path_rows = self.path_rows.n_rows + self.path_rows.n_clearing
+        self.n_rows = 3 * n_obstacles + n_boundary if constraints == "paper" else path_rows + n_boundary + 6
         self.soft_penalty = soft_penalty
         self.max_lateral_acceleration = max_lateral_acceleration
         self.soft_steering = soft_steering
@@ -264,7 +267,7 @@ class SafetyFilter:
         low, high = self.qp_box(scene)
         target = np.clip(np.array([u_rl[0], np.tan(u_rl[1])]), low, high)
         w_full, w_plain = self.margin(scene.dt, sigma_ju), self.margin(scene.dt, 0.0)
-        rows, road, lane = self._rows(scene)
+        rows, road, lane, clearing, contact_time = self._rows(scene)
         if len(road) == 0:
             outcome = StageOutcome(target, "none", w_full, 0.0, float("inf"), True, 0)
             return self._result(outcome, target, SolveLog(), w_full, 0, float("inf"))
@@ -280,6 +283,8 @@ class SafetyFilter:
             linear=LinearRows.around(rows, target),
             road=road,
             lane=lane,
+            clearing=clearing,
+            contact_time=contact_time,
             low=low,
             high=high,
             target=target,
@@ -301,15 +306,21 @@ class SafetyFilter:
 
         :return: the rows and the road mask, shape (k,)
         """
-        rows, road, _ = self._rows(scene)
+        rows, road, *_ = self._rows(scene)
         return rows, road
 
-    def _rows(self, scene: Scene) -> tuple[TTCBFRows, np.ndarray, np.ndarray]:
-        """:meth:`rows` and the mask of the lane-corridor rows (the last road rows; none for the paper's rows)."""
+    def _rows(self, scene: Scene) -> tuple[TTCBFRows, np.ndarray, np.ndarray, np.ndarray, Callable | None]:
+        """
+        :meth:`rows`, the masks of the lane-corridor rows (the last road rows) and of the clearing rows
+        (:meth:`~sb3_usdc.safety.path_rows.PathRows.clearing`: the path rows with a positive acceleration
+        coefficient), and the ladder's ``contact_time`` (:class:`~sb3_usdc.safety.ladder.LadderProblem`); none of the
+        three for the paper's rows.
+        """
         if self.constraints == "paper":
             pairs = select_pairs(scene, self.n_obstacles, self.n_boundary, self.constant_velocity, self.road_model)
             rows = ttcbf_rows(scene.ego_state, pairs, scene.wheelbase, scene.dt, self.decay)
-            return rows, ~pairs.is_obstacle, np.zeros(len(rows.h), dtype=bool)
+            none = np.zeros(len(rows.h), dtype=bool)
+            return rows, ~pairs.is_obstacle, none, none, None
         kerbs = select_pairs(scene, 0, self.n_boundary, self.constant_velocity, self.road_model)
         corridor = self.path_rows.corridor_pairs(scene)
         road = BarrierPairs(
@@ -317,11 +328,14 @@ class SafetyFilter:
             normals=np.concatenate([kerbs.normals, corridor.normals]),
         )
         road_rows = ttcbf_rows(scene.ego_state, road, scene.wheelbase, scene.dt, self.path_rows.road_decay)
-        path = self.path_rows(scene)
+        projection = self.path_rows.project(scene)
+        path = self.path_rows(scene, projection)
         is_road = np.concatenate([np.zeros(len(path.h), dtype=bool), np.ones(len(road), dtype=bool)])
         is_lane = np.concatenate([np.zeros(len(path.h) + len(kerbs), dtype=bool), np.ones(len(corridor), dtype=bool)])
+        is_clearing = np.concatenate([path.coefficients[:, 1] > 0.0, np.zeros(len(road), dtype=bool)])
         h = np.concatenate([path.h, road_rows.h])
-        return TTCBFRows(h, np.concatenate([path.coefficients, road_rows.coefficients])), is_road, is_lane
+        rows = TTCBFRows(h, np.concatenate([path.coefficients, road_rows.coefficients]))
+        return rows, is_road, is_lane, is_clearing, partial(self.path_rows.first_contact, scene, projection)
 
     def _result(
         self, outcome: StageOutcome, target: np.ndarray, log: SolveLog, margin: float, n_rows: int, min_h: float

@@ -24,6 +24,16 @@ returned because a solve failed):
    ``intervened=False``, ``meets_rows=False``.
 5. ``"emergency"``: full braking ``a_lon = a_min`` with the soft stage's steering. Pure numpy, it cannot fail.
 
+**Clearing the conflict zone** (issue 17, item 4; path rows only): where clearing rows are violated (a crossing
+vehicle will sweep the ego's path where the ego can no longer stop before it, :meth:`~sb3_usdc.safety.path_rows.
+PathRows.clearing`), braking, the answer of stages 4 and 5, stops the ego in that vehicle's way. The ladder then also
+tries keeping moving: the least acceleration in ``[a_RL, a_max]`` that meets every clearing row (``a_max`` where none
+does), with the same steering, and executes it (stage ``"soft"``, status ``soft:clear``) where, held along the path,
+it meets the predicted traffic later than the braking answer held (or never within the prediction horizon:
+:meth:`~sb3_usdc.safety.path_rows.PathRows.first_contact`): continuing is then the safer of the two. A vehicle ahead
+that the ego would run into counts like the one that would sweep it, so the ladder never trades one for the other
+blindly; on a tie it brakes.
+
 A solution is accepted when its status is ``"optimal"`` or ``"inaccurate"``, it is finite, inside the box (to
 ``tol``) and, for the hard stages, violates no linear row by more than ``tol`` and no exact row by more than ``tol``
 (normalised by the row's gradient norm). Non-finite rows count as violated.
@@ -31,6 +41,7 @@ A solution is accepted when its status is ``"optimal"`` or ``"inaccurate"``, it 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -131,6 +142,11 @@ class LadderProblem:
     :param linear: ``rows`` linearised around ``target``
     :param road: True for road rows, shape (k,)
     :param lane: True for the lane-corridor rows among them (``constraints="path"``), shape (k,)
+    :param clearing: True for the clearing rows (``constraints="path"``: a conflict the ego can no longer stop
+        before, cleared only by keeping moving; :meth:`~sb3_usdc.safety.path_rows.PathRows.clearing`), shape (k,)
+    :param contact_time: ``accelerations -> times``: the first predicted contact with the traffic (s, ``inf``: none
+        within the prediction horizon) of the ego holding each longitudinal acceleration along its path
+        (:meth:`~sb3_usdc.safety.path_rows.PathRows.first_contact`); None: no clearing (the paper's rows)
     :param low: the QP box with the filter's steering limits (:meth:`SafetyFilter.steering_limits`)
     :param high: upper end of that box
     :param target: the clipped ``u_RL``
@@ -143,12 +159,14 @@ class LadderProblem:
     linear: LinearRows
     road: np.ndarray
     lane: np.ndarray
+    clearing: np.ndarray
     low: np.ndarray
     high: np.ndarray
     target: np.ndarray
     w_full: float
     w_plain: float
     speed: float
+    contact_time: Callable[[np.ndarray], np.ndarray] | None = None
 
 
 @dataclass(frozen=True)
@@ -321,9 +339,30 @@ class InfeasibilityLadder:
                     u = soft_high
                 elif at_emergency <= at_u:
                     u = emergency
-                return self._outcome(problem, u, "soft", problem.w_plain, linear, 1)
+                return self._clear_or(problem, u, "soft", plain, log)
             log.statuses.append("soft:rejected")
-        return self._outcome(problem, emergency, "emergency", problem.w_plain, linear, 1)
+        return self._clear_or(problem, emergency, "emergency", plain, log)
+
+    def _clear_or(
+        self, problem: LadderProblem, braking: np.ndarray, stage: str, plain: np.ndarray, log: SolveLog
+    ) -> StageOutcome:
+        """
+        ``braking`` (the soft or emergency answer) or, where it breaks a clearing row and keeping moving meets the
+        predicted traffic later (or never), the clearing action (module docstring, "Clearing the conflict zone").
+
+        :param plain: the normalised right-hand sides of every row with the margin ``W(0)``
+        """
+        linear = problem.linear
+        clearing = problem.clearing & (linear.matrix[:, 0] > 0.0)
+        if problem.contact_time is not None and row_violation(linear.matrix[clearing], plain[clearing], braking) > self.tol:
+            # each clearing row is a lower bound on the acceleration for the fixed steering: the least that meets all
+            needed = (plain[clearing] - linear.matrix[clearing, 1] * braking[1]) / linear.matrix[clearing, 0]
+            go = np.array([np.clip(np.max(needed), problem.target[0], problem.high[0]), braking[1]])
+            t_braking, t_go = problem.contact_time(np.array([braking[0], go[0]]))
+            if t_go > t_braking:
+                log.statuses.append(f"soft:clear (contact in {t_go:.2f} s, braking {t_braking:.2f} s)")
+                return self._outcome(problem, go, "soft", problem.w_plain, linear, 1)
+        return self._outcome(problem, braking, stage, problem.w_plain, linear, 1)
 
     def _road_steering(self, problem: LadderProblem, plain: np.ndarray, log: SolveLog) -> float:
         """

@@ -38,11 +38,26 @@ next lane meets the traffic there), ahead of the ego's front circle. Circles tha
   in and is a conflict like crossing traffic (stop before the box or before ``s_in``, committed otherwise). No stop
   before the box for a merger ahead: the ego slots in behind it.
 * One row per circle (its smallest ``h``); the rows of the ``n_rows`` smallest ``h`` are kept.
+* **clearing rows** (:meth:`PathRows.clearing`; the "commit and keep moving" of a committed ego): a crossing
+  trajectory that the ego cannot stop before even at full braking ``-a_min`` (the committed conflicts above, which
+  get no braking row), or that will sweep the ego's own footprint (it occupies the path between the ego's rear
+  circle and its front, ``s_in > s_r - R_j``), asks the ego to have its rear circle past the far end of the conflict,
+  ``s_out + R_j``, ``clearing_gap`` before the obstacle arrives: with ``T = tau_in - clearing_gap`` (at least one
+  step ``dt``) and ``D = s_out + R_j - s_r``, ``h = v T + a_c T^2 / 2 - D`` (``a_c`` = ``crossing_acceleration``):
+  the ego can still clear accelerating at ``a_c``. Only where clearing is possible at all (full throttle covers
+  ``D`` by ``tau_in``, the speed capped at :data:`TOP_SPEED`; the row itself may then be infeasible, and the ladder
+  weighs keeping moving against braking, :mod:`sb3_usdc.safety.ladder`), where no conflict that cannot be cleared
+  arrives earlier where this one lies (the front circle of the same car, say), and where the obstacle does not leave
+  before the ego could get there: else nothing the ego does helps and braking stays the rule. The ``n_clearing``
+  smallest ``h`` are kept, one per circle.
 
 Along the path ``s_dot = v`` and ``s_j`` moves at ``w_j``, so ``h_dot = w_j - v - v a / a_b`` and ``h_ddot = -a -
 a^2 / a_b``; the TTCBF condition (E25, r = 2) ``g = dt h_dot + dt^2 / 2 h_ddot + decay h >= W`` uses the bound
 ``a^2 <= max(a_min^2, a_max^2)`` (conservative by at most ``dt^2 max a^2 / (2 a_b)``, 2.5 cm at 10 Hz), so ``g`` is
-affine in ``a_lon`` and does not depend on the steering: the rows never make the filter swerve. ``h`` is in metres
+affine in ``a_lon`` and does not depend on the steering: the rows never make the filter swerve. For a clearing row
+``T`` falls at 1 and ``D`` at ``v``, so ``h_dot = T (a - a_c)`` and, ``a`` held over the step, ``h_ddot = -(a -
+a_c)``: ``g = (a - a_c) (dt T - dt^2 / 2) + decay h``, affine in ``a_lon`` with a positive slope (accelerating
+helps; the speed cap is ignored there, it matters only for large ``T``, where the row is slack). ``h`` is in metres
 (the paper's rows in m^2); the margin ``W(sigma_JU)`` of E29-E30 and the vote of E31 apply unchanged.
 """
 
@@ -52,6 +67,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sb3_usdc.common.utils import check_integer
 from sb3_usdc.geometry import Polyline, travel_time
 from sb3_usdc.safety.constraints import BarrierPairs, TTCBFRows
 from sb3_usdc.scene import Scene
@@ -86,7 +102,10 @@ class PathRows:
         (shipped model, ``usdc`` mode, 200 episodes): 3.0 lowers no collision rate and freezes 5 points more
         episodes, behind cars waiting at their stop lines (``docs/safety_filter.md``, collision census)
     :param foe_top_speed: top speed of that arrival (m/s), or the obstacle's own speed if faster
-    :param n_rows: most rows kept, those with the smallest ``h``
+    :param n_rows: most braking rows kept, those with the smallest ``h``
+    :param n_clearing: most clearing rows kept (module docstring), those with the smallest ``h`` (0: none, the rows
+        before the clearing rows existed)
+    :param clearing_gap: a clearing row has the ego's rear clear the conflict this long before the obstacle arrives (s)
     :param corridor_half_width: largest offset of an ego circle centre from the route's centre line (m) kept by the
         lane-corridor rows (:meth:`corridor_pairs`); None: no corridor rows
     :param road_decay: ``lambda`` of the paper's road rows in the ``"path"`` constraint set (``SafetyFilter.decay`` is
@@ -108,6 +127,8 @@ class PathRows:
     foe_acceleration: float | None = None
     foe_top_speed: float = 10.0
     n_rows: int = 6
+    n_clearing: int = 3
+    clearing_gap: float = 0.25
     corridor_half_width: float | None = 1.5
     road_decay: float = 0.5
 
@@ -121,8 +142,10 @@ class PathRows:
                 raise ValueError(f"PathRows.{name} must be > 0, got {getattr(self, name)}")
         if self.corridor_half_width is not None and not self.corridor_half_width > 0.0:
             raise ValueError(f"PathRows.corridor_half_width must be > 0 or None, got {self.corridor_half_width}")
-        if self.buffer < 0.0 or self.pass_gap < 0.0 or self.clear_gap < 0.0 or self.n_rows < 1:
-            raise ValueError("PathRows.buffer, pass_gap and clear_gap must be >= 0 and n_rows >= 1")
+        if min(self.buffer, self.pass_gap, self.clear_gap, self.clearing_gap) < 0.0:
+            raise ValueError("PathRows.buffer, pass_gap, clear_gap and clearing_gap must be >= 0")
+        check_integer("PathRows.n_rows", self.n_rows, 1)
+        check_integer("PathRows.n_clearing", self.n_clearing, 0)
 
     def corridor_pairs(self, scene: Scene) -> BarrierPairs:
         """
@@ -150,37 +173,43 @@ class PathRows:
             normals=np.concatenate([-left, left]),
         )
 
-    def __call__(self, scene: Scene) -> TTCBFRows:
-        """The path rows of ``scene``: ``h`` (m) and the coefficients of ``g`` in ``[1, a, t, a t, t^2]``."""
-        h, speeds, _ = self.barriers(scene)
+    def __call__(self, scene: Scene, projection: PathProjection | None = None) -> TTCBFRows:
+        """
+        The path rows of ``scene``, braking rows then clearing rows: ``h`` (m) and the coefficients of ``g`` in
+        ``[1, a, t, a t, t^2]`` (braking rows have a negative ``a`` coefficient, clearing rows a positive one).
+
+        :param projection: :meth:`project` of ``scene`` (computed if not given)
+        """
+        projection = self.project(scene) if projection is None else projection
+        h, speeds, _ = self.barriers(scene, projection)
+        h_clear, times, _ = self.clearing(scene, projection)
         v = scene.ego_state[2]
         dt, braking = scene.dt, self.braking
         a_bound = max(scene.action_low[0] ** 2, scene.action_high[0] ** 2)
-        # g = dt h_dot + dt^2/2 h_ddot + lambda h with h_dot = w - v - v a / a_b, h_ddot = -a - a^2 / a_b (E25, r = 2)
-        coefficients = np.zeros((len(h), 5))
-        coefficients[:, 0] = dt * (speeds - v) + self.decay * h - 0.5 * dt**2 * a_bound / braking
-        coefficients[:, 1] = -dt * v / braking - 0.5 * dt**2
-        return TTCBFRows(h, coefficients)
+        coefficients = np.zeros((len(h) + len(h_clear), 5))
+        # braking: g = dt h_dot + dt^2/2 h_ddot + lambda h with h_dot = w - v - v a / a_b, h_ddot = -a - a^2 / a_b (E25)
+        coefficients[: len(h), 0] = dt * (speeds - v) + self.decay * h - 0.5 * dt**2 * a_bound / braking
+        coefficients[: len(h), 1] = -dt * v / braking - 0.5 * dt**2
+        # clearing: g = (a - a_c) (dt T - dt^2 / 2) + lambda h (module docstring)
+        slope = dt * times - 0.5 * dt**2
+        coefficients[len(h) :, 0] = self.decay * h_clear - self.crossing_acceleration * slope
+        coefficients[len(h) :, 1] = slope
+        return TTCBFRows(np.concatenate([h, h_clear]), coefficients)
 
-    def barriers(self, scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def project(self, scene: Scene) -> PathProjection | None:
         """
-        The barriers of the rows of ``scene`` (module docstring), smallest ``h`` first.
-
-        :return: ``h`` (m), the obstacle speeds along the path ``w_j`` (m/s) and the index of each row's obstacle
-            circle in ``scene.obstacle_centers``, shapes (n,) with ``n <= n_rows``
+        The obstacles' predicted trajectories (the scene's, else constant velocity over ``horizon``) projected on the
+        ego's path (the straight line along the heading without one); None without obstacles.
         """
-        empty = (np.zeros(0), np.zeros(0), np.zeros(0, dtype=int))
-        x, y, v, phi = scene.ego_state
+        x, y, _, phi = scene.ego_state
         heading = np.array([np.cos(phi), np.sin(phi)])
         path = scene.path_points
         if len(path) == 0:
             path = np.array([x, y]) + np.array([0.0, STRAIGHT_PATH_LENGTH])[:, None] * heading
         if len(scene.obstacle_centers) == 0:
-            return empty
+            return None
         path = Polyline(path)
         ego_arc, ego_offset, _ = path.project(np.array([x, y]))
-        front = ego_arc + scene.ego_circle_offsets.max()
-        back = ego_arc + scene.ego_circle_offsets.min()
         if len(scene.prediction_times):
             taus = scene.prediction_times
             predicted, owners = scene.predicted_trajectories()
@@ -189,8 +218,35 @@ class PathRows:
             predicted = scene.obstacle_centers[None] + taus[:, None, None] * scene.obstacle_velocities[None]
             owners = np.arange(len(scene.obstacle_centers))
         arcs, laterals, tangents = path.project(predicted)  # (T, M): one column per predicted trajectory
-        reach = scene.ego_radius + scene.obstacle_radii[owners]  # R_j
-        occupied = (np.abs(laterals - ego_offset) < reach) & (arcs > front)
+        return PathProjection(
+            ego_arc=float(ego_arc),
+            front=float(ego_arc + scene.ego_circle_offsets.max()),
+            back=float(ego_arc + scene.ego_circle_offsets.min()),
+            taus=taus,
+            predicted=predicted,
+            owners=owners,
+            arcs=arcs,
+            near=np.abs(laterals - ego_offset) < (scene.ego_radius + scene.obstacle_radii[owners]),
+            tangents=tangents,
+            reach=scene.ego_radius + scene.obstacle_radii[owners],
+        )
+
+    def barriers(self, scene: Scene, projection: PathProjection | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """
+        The barriers of the braking rows of ``scene`` (module docstring), smallest ``h`` first.
+
+        :param projection: :meth:`project` of ``scene`` (computed if not given)
+        :return: ``h`` (m), the obstacle speeds along the path ``w_j`` (m/s) and the index of each row's obstacle
+            circle in ``scene.obstacle_centers``, shapes (n,) with ``n <= n_rows``
+        """
+        empty = (np.zeros(0), np.zeros(0), np.zeros(0, dtype=int))
+        p = self.project(scene) if projection is None else projection
+        if p is None:
+            return empty
+        v = scene.ego_state[2]
+        ego_arc, front, back, taus = p.ego_arc, p.front, p.back, p.taus
+        arcs, tangents, reach, owners = p.arcs, p.tangents, p.reach, p.owners
+        occupied = p.near & (arcs > front)
         used = occupied.any(axis=0)
         if not used.any():
             return empty
@@ -211,11 +267,7 @@ class PathRows:
         cleared = travel_time(s_out + reach - back, v, self.crossing_acceleration, self.crossing_speed)
         relevant = (cleared + self.pass_gap > tau_in_early) & (arrival < tau_out + self.clear_gap)
         along_now = np.einsum("ji,ji->j", velocities, tangents[0, columns])
-        # velocity of the trajectory where it enters the path (a turning car's differs from its velocity now)
-        entering = velocities
-        if len(taus) > 1:
-            entering = np.gradient(predicted[:, columns], taus, axis=0)[entry, np.arange(len(columns))]
-        along_in = np.einsum("ji,ji->j", entering, tangents[entry, columns])
+        entering, along_in = p.entering(columns, entry, velocities)
         stopping, full_stop = v * v / (2.0 * self.braking), v * v / (2.0 * -scene.action_low[0])
         # on the path now: stop behind the circle where it is, crediting its own braking from w_j along the path
         along = np.where(now, np.maximum(along_now, 0.0), 0.0)
@@ -248,3 +300,118 @@ class PathRows:
         keep = keep[np.argsort(h[keep], kind="stable")]  # smallest h first
         order = keep[np.sort(np.unique(owners[keep], return_index=True)[1])][: self.n_rows]  # one row per circle
         return h[order], speeds[order], owners[order]
+
+    def clearing(self, scene: Scene, projection: PathProjection | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """
+        The barriers of the clearing rows of ``scene`` (module docstring), smallest ``h`` first.
+
+        :param projection: :meth:`project` of ``scene`` (computed if not given)
+        :return: ``h`` (m), the time ``T`` by which the ego's rear must have cleared the conflict (s) and the index of
+            each row's obstacle circle in ``scene.obstacle_centers``, shapes (n,) with ``n <= n_clearing``
+        """
+        empty = (np.zeros(0), np.zeros(0), np.zeros(0, dtype=int))
+        p = self.project(scene) if projection is None else projection
+        if p is None or self.n_clearing == 0:
+            return empty
+        v = scene.ego_state[2]
+        # occupied from the ego's rear circle on, not now (a leader, or a contact), later: crossing or sweeping traffic
+        occupied = p.near & (p.arcs > p.back - p.reach)
+        used = occupied.any(axis=0) & ~occupied[0]
+        if not used.any():
+            return empty
+        columns = np.flatnonzero(used)
+        occupied, arcs, reach, owners = occupied[:, used], p.arcs[:, used], p.reach[used], p.owners[used]
+        s_in = np.where(occupied, arcs, np.inf).min(axis=0)
+        s_out = np.where(occupied, arcs, -np.inf).max(axis=0)
+        entry = np.argmax(occupied, axis=0)
+        tau_in = p.taus[entry]
+        tau_out = np.where(occupied[-1], np.inf, p.taus[len(p.taus) - 1 - np.argmax(occupied[::-1], axis=0)])
+        entering, along_in = p.entering(columns, entry, scene.obstacle_velocities[owners])
+        crossing = along_in <= self.merge_cosine * np.linalg.norm(entering, axis=1)  # mergers are leaders (barriers)
+        full_stop = v * v / (2.0 * -scene.action_low[0])
+        committed = s_in - p.front - reach < full_stop  # no stop before the conflict, even at full braking
+        times = np.maximum(tau_in - self.clearing_gap, scene.dt)
+        distance = s_out + reach - p.back  # the rear circle past the far end of the conflict
+        arrival = travel_time(s_in - reach - p.front, v, scene.action_high[0], TOP_SPEED)
+        conflicts = crossing & committed & (distance > 0.0) & (arrival < tau_out + self.clear_gap)
+        # possible: full throttle clears it by the obstacle's first predicted sample on the path (the row asks
+        # for clearing_gap more, and may be infeasible: the ladder then weighs keeping moving against braking)
+        possible = travel_time(distance, v, scene.action_high[0], TOP_SPEED) <= tau_in
+        # a conflict that cannot be cleared (e.g. the front circle of the car whose rear circle this is) blocks those
+        # that arrive later where it will be: clearing them would not get the ego out of its way
+        low, high = s_in - reach, s_out + reach
+        overlapping = (low[:, None] < high[None]) & (low[None] < high[:, None]) & (tau_in[:, None] <= tau_in[None])
+        blocked = np.any(overlapping & (conflicts & ~possible)[:, None], axis=0)
+        h = v * times + 0.5 * self.crossing_acceleration * times**2 - distance
+        keep = np.flatnonzero(conflicts & possible & ~blocked)
+        keep = keep[np.argsort(h[keep], kind="stable")]  # smallest h first
+        order = keep[np.sort(np.unique(owners[keep], return_index=True)[1])][: self.n_clearing]  # one row per circle
+        return h[order], times[order], owners[order]
+
+    def first_contact(self, scene: Scene, projection: PathProjection | None, accelerations: np.ndarray) -> np.ndarray:
+        """
+        The first predicted contact of the ego with the traffic, for each longitudinal acceleration held along its
+        path: braking to a standstill, or accelerating up to ``crossing_speed`` (or the ego's speed if faster). A
+        contact is a predicted circle within ``R_j`` of the path (at the ego's offset) between the ego's rear and
+        front circles widened by ``R_j``, at one of the prediction times.
+
+        :param projection: :meth:`project` of ``scene`` (None: no obstacles)
+        :param accelerations: shape (k,) (m/s^2)
+        :return: the times (s), ``inf`` where no contact is predicted within the horizon, shape (k,)
+        """
+        accelerations = np.asarray(accelerations, dtype=np.float64)
+        if projection is None:
+            return np.full(len(accelerations), np.inf)
+        p, v = projection, scene.ego_state[2]
+        taus = p.taus[None]
+        a = accelerations[:, None]
+        top = max(v, self.crossing_speed)
+        # time the profile holds a: to a standstill (braking) or to the top speed (accelerating), then constant speed
+        hold = np.where(a < 0.0, v / np.maximum(-a, 1e-9), np.where(a > 0.0, (top - v) / np.maximum(a, 1e-9), np.inf))
+        t = np.minimum(taus, hold)
+        travelled = v * t + 0.5 * a * t**2 + np.where(a > 0.0, top, 0.0) * np.maximum(taus - hold, 0.0)  # (k, T)
+        rear, front = (p.back - p.ego_arc) + p.ego_arc + travelled, (p.front - p.ego_arc) + p.ego_arc + travelled
+        arcs, reach = p.arcs[None], p.reach[None, None]
+        contact = p.near[None] & (arcs > rear[..., None] - reach) & (arcs < front[..., None] + reach)  # (k, T, M)
+        hit = contact.any(axis=2)
+        return np.where(hit.any(axis=1), p.taus[np.argmax(hit, axis=1)], np.inf)
+
+
+@dataclass(frozen=True)
+class PathProjection:
+    """
+    The obstacles' predicted trajectories projected on the ego's path (:meth:`PathRows.project`): one column per
+    trajectory, one row per prediction time.
+
+    :param ego_arc: arc length of the ego's reference point (m)
+    :param front: arc length of its front circle (m)
+    :param back: arc length of its rear circle (m)
+    :param taus: prediction times (s), shape (T,)
+    :param predicted: predicted circle centres (m), shape (T, M, 2)
+    :param owners: the obstacle circle of each trajectory, shape (M,)
+    :param arcs: their arc lengths along the path (m), shape (T, M)
+    :param near: within ``R_j`` of the path shifted by the ego's own offset from it, shape (T, M)
+    :param tangents: the path's unit tangent at their projections, shape (T, M, 2)
+    :param reach: ``R_j = r_ego + r_j`` (m), shape (M,)
+    """
+
+    ego_arc: float
+    front: float
+    back: float
+    taus: np.ndarray
+    predicted: np.ndarray
+    owners: np.ndarray
+    arcs: np.ndarray
+    near: np.ndarray
+    tangents: np.ndarray
+    reach: np.ndarray
+
+    def entering(self, columns: np.ndarray, entry: np.ndarray, velocities: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """
+        The velocity of trajectories ``columns`` where they enter the path at time index ``entry`` (a turning car's
+        differs from its velocity now; ``velocities`` with a single prediction time), and its component along the path.
+        """
+        entering = velocities
+        if len(self.taus) > 1:
+            entering = np.gradient(self.predicted[:, columns], self.taus, axis=0)[entry, np.arange(len(columns))]
+        return entering, np.einsum("ji,ji->j", entering, self.tangents[entry, columns])
