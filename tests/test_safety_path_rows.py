@@ -76,8 +76,12 @@ def test_conflict_in_the_box_stops_the_ego_before_the_box_and_a_committed_ego_ke
     # too close to stop before the box (box entry 8 m ahead at 8 m/s): stop before the conflict point instead
     rows = settings(scene((crossing(3.0),), path_box_entry=58.0))
     np.testing.assert_allclose(rows.h, 30.0 - front - 2 * base.ego_radius - settings.buffer - 8.0)
-    # too close to stop before the conflict point (6 m ahead at 14 m/s): committed, no row
-    assert len(settings(scene(((11.0, -9.0, np.pi / 2, 8.0),), speed=14.0, path_box_entry=None)).h) == 0
+    # too close to stop before the conflict point (6 m ahead at 14 m/s): committed, no braking row; and no clearing
+    # row either: the car's front circle arrives (0.75 s) before the ego's rear can clear it even at full throttle
+    # (0.94 s), which also makes clearing its later circles pointless
+    committed = scene(((11.0, -9.0, np.pi / 2, 8.0),), speed=14.0, path_box_entry=None)
+    assert len(settings.barriers(committed)[0]) == 0 and len(settings.clearing(committed)[0]) == 0
+    assert len(settings(committed).h) == 0
 
 
 STOPPED_AHEAD = dict(vehicles=((25.0, 0.0, 0.0, 0.0),), dt=0.1, max_steps=80)
@@ -222,3 +226,66 @@ def test_a_faster_merger_close_behind_cuts_in_and_one_with_room_follows():
     assert len(PathRows(merge_headway=1e-6)(merger(-9.0, speed=10.0)).h) == 0  # gap 9 m: room without the headway
     with pytest.raises(ValueError, match="merge_headway"):
         PathRows(merge_headway=0.0)
+
+
+def sweeper(x: float, arrival: float, speed: float = 8.0) -> tuple[float, float, float, float]:
+    """A car crossing the path at ``x`` from y < 0 at 8 m/s, its front circle ``R = 2.2`` m from the path at ``arrival``."""
+    return (x, -(speed * arrival + 1.55 + 2.2), np.pi / 2, speed)
+
+
+def test_a_committed_conflict_gets_a_clearing_row_that_asks_for_acceleration():
+    # ego at 10 m/s, a car crossing at x = 14 m, its front circle on the path between 1.5 and 1.75 s (first sample
+    # 1.75 s): the ego cannot stop before it (9 m < 10 m at 5 m/s^2) but can clear it. Its rear circle (arc -0.3 m)
+    # must pass the conflict's far end plus R = 14 + 2.2 m (D = 16.5 m) clearing_gap (0.25 s) before: T = 1.5 s and
+    # h = v T + a_c T^2 / 2 - D = 15 + 2.8125 - 16.5 (a_c = 2.5 m/s^2). The later circles get rows with more time.
+    settings = PathRows()
+    situation = scene((sweeper(14.0, 1.6),), speed=10.0, path_box_entry=None)
+    assert len(settings.barriers(situation)[0]) == 0  # committed: no braking row
+    h, times, owners = settings.clearing(situation)
+    np.testing.assert_allclose(h[0], 1.3125)
+    np.testing.assert_allclose(times, [1.5, 1.75, 1.75])  # its middle and rear circles arrive at 1.79 and 1.99 s
+    assert owners[0] == 2 and sorted(owners) == [0, 1, 2]  # one row per circle, the front circle's first (smallest h)
+    rows = settings(situation)
+    assert np.all(rows.coefficients[:, 1] > 0.0)  # accelerating helps: the filter can tell them from braking rows
+    # g(a) = (a - a_c) (dt T - dt^2 / 2) + decay h (the TTCBF of E25 for h_dot = T (a - a_c), h_ddot = -(a - a_c))
+    a = 1.0
+    slope = 0.1 * 1.5 - 0.5 * 0.1**2
+    np.testing.assert_allclose(rows.values(np.array([a, 0.0]))[0], (a - 2.5) * slope + 0.5 * 1.3125)
+
+    # h_dot by finite differences along the profile the barrier assumes (T falls at 1, D at v, v grows at a)
+    def h_at(t):
+        v, T, D = 10.0 + a * t, 1.5 - t, 16.5 - (10.0 * t + 0.5 * a * t**2)
+        return v * T + 1.25 * T**2 - D
+
+    np.testing.assert_allclose((h_at(1e-6) - h_at(-1e-6)) / 2e-6, 1.5 * (a - 2.5), rtol=1e-6)
+    assert len(PathRows(n_clearing=0).clearing(situation)[0]) == 0
+    with pytest.raises(ValueError, match="n_clearing"):
+        PathRows(n_clearing=1.5)
+    with pytest.raises(ValueError, match="clearing_gap"):
+        PathRows(clearing_gap=-0.1)
+
+
+def test_first_contact_follows_the_braking_and_the_accelerating_profile():
+    # the car sweeps x = 4 m (within the ego's footprint widened by R: -2.5 to 5 m) from 0.7 s on (first sample 0.75 s)
+    settings = PathRows()
+    situation = scene((sweeper(4.0, 0.7, speed=6.0),), speed=8.56, path_box_entry=None)
+    times = settings.first_contact(situation, settings.project(situation), np.array([-5.0, -0.6, 3.0]))
+    # braking or nearly holding speed, the ego's rear circle (-0.3 + travelled - R) is still short of x = 4 at 0.75 s:
+    # -0.3 + 8.56 * 0.75 - 0.3 * 0.75^2 - 2.2 = 3.75; full throttle gets it to 4.76, past the car, which passes behind
+    np.testing.assert_allclose(times, [0.75, 0.75, np.inf])
+    assert np.all(np.isinf(settings.first_contact(scene(), settings.project(scene()), np.zeros(2))))  # no traffic
+
+
+def test_the_filter_keeps_moving_out_of_a_sweeping_car_s_way_instead_of_braking_in_it():
+    # census case (straight, seed 20151): leaving the box at 8.6 m/s, the model brakes gently while a car from the side
+    # will sweep the ego's rear; braking (no path row before this issue) left the ego in its way
+    situation = scene((sweeper(4.0, 0.7, speed=6.0),), speed=8.56, path_box_entry=None)
+    u_rl = np.array([-0.6, 0.0])
+    before = SafetyFilter(path_rows=PathRows(n_clearing=0)).solve(situation, u_rl)
+    assert before.stage == "none" and not before.intervened
+    result = SafetyFilter().solve(situation, u_rl)
+    assert result.stage == "soft" and any(status.startswith("soft:clear") for status in result.statuses)
+    assert result.action[0] == pytest.approx(3.0)  # no acceleration meets the clearing rows with their gap: full throttle
+    # with the car further away the clearing row is feasible: the hard QP asks for just enough acceleration
+    relaxed = SafetyFilter().solve(scene((sweeper(14.0, 1.6),), speed=10.0, path_box_entry=None), np.array([-3.0, 0.0]))
+    assert relaxed.stage == "hard" and -3.0 < relaxed.action[0] < 3.0

@@ -596,3 +596,22 @@ def test_soft_stage_steers_to_break_the_road_rows_least_where_none_can_be_met(ba
     assert moving.stage == "soft" and moving.u[1] == pytest.approx(HIGH[1])
     creeping = linear_ladder(flt, matrix, rhs, road, target, speed=0.5)  # below LEAST_VIOLATION_SPEED: u_RL's
     assert creeping.stage == "soft" and creeping.u[1] == pytest.approx(-0.5)
+
+
+def test_soft_stage_keeps_moving_out_of_a_conflict_only_where_that_meets_the_traffic_later():
+    """A clearing row (a >= 2) against a car ahead (a <= -1): brake, unless keeping moving meets the traffic later."""
+    flt = SafetyFilter()
+    matrix, rhs = np.array([[-1.0, 0.0], [1.0, 0.0]]), np.array([1.0, 2.0])
+    road, clearing = np.zeros(2, dtype=bool), np.array([False, True])
+    target = np.array([0.5, 0.1])
+    later = lambda accelerations: np.where(np.asarray(accelerations) > 0.5, np.inf, 1.0)  # noqa: E731
+    sooner = lambda accelerations: np.where(np.asarray(accelerations) > 0.5, 0.5, 1.0)  # noqa: E731
+    statuses = []
+    outcome = linear_ladder(flt, matrix, rhs, road, target, statuses, clearing=clearing, contact_time=later)
+    assert outcome.stage == "soft"
+    np.testing.assert_allclose(outcome.u, [2.0, 0.1])  # the least acceleration that meets the clearing row
+    assert any(status.startswith("soft:clear") for status in statuses)
+    for contact_time in (sooner, None):  # the car ahead is met sooner, or no contact model (the paper's rows)
+        outcome = linear_ladder(flt, matrix, rhs, road, target, clearing=clearing, contact_time=contact_time)
+        assert outcome.stage == "soft"
+        np.testing.assert_allclose(outcome.u, [-1.0, 0.1], atol=1e-6)  # braking for the car ahead, as before
