@@ -566,8 +566,11 @@ def test_soft_stage_stays_well_scaled_with_unreachable_rows():
     target = np.array([2.0, 0.0])
     outcome = linear_ladder(flt, matrix, rhs, np.zeros(2, dtype=bool), target, statuses := [])
     assert outcome.stage == "soft", statuses
-    np.testing.assert_array_equal(outcome.u, target)  # never above the acceleration of u_RL, its steering kept
-    assert outcome.max_violation == pytest.approx(1e6 - 2.0) and not outcome.meets_rows
+    # braking cannot improve on u_RL; the action of the box that breaks no row more (full throttle, the steering row
+    # met): both rows' violations lower, finite
+    assert "soft:pareto" in statuses
+    np.testing.assert_allclose(outcome.u, [HIGH[0], 0.5])  # the nearest steering to u_RL's that meets its row
+    assert outcome.max_violation == pytest.approx(1e6 - HIGH[0]) and not outcome.meets_rows
 
 
 def test_least_violation_steering_on_hand_made_rows():

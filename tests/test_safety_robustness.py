@@ -102,8 +102,6 @@ def filtered_step(env: SyntheticSceneEnv, action: list[float], backend: str = "f
         (dict(ego_state=(0.0, 0.0, 0.0, 0.0), vehicles=np.zeros((0, 4)), kerb_y=2.0, dt=0.2), [1.0, 0.0]),
         # a car stopped 9 m ahead at 8 m/s, u_RL already brakes fully
         (dict(ego_state=(0.0, 0.0, 8.0, 0.0), vehicles=((9.0, 0.0, 0.0, 0.0),), dt=0.1), [-1.0, 0.0]),
-        # a car closing in from behind at 15 m/s: only rows that braking makes worse are violated
-        (dict(ego_state=(0.0, 0.0, 2.0, 0.0), vehicles=((-8.0, 0.0, 0.0, 15.0),), dt=0.1), [0.0, 0.0]),
     ],
 )
 def test_soft_stage_that_cannot_improve_on_u_rl_reports_it_as_unsafe(backend, env, action):
@@ -113,6 +111,25 @@ def test_soft_stage_that_cannot_improve_on_u_rl_reports_it_as_unsafe(backend, en
     np.testing.assert_array_equal(report["executed_action"], np.array(action, dtype=np.float32))
     np.testing.assert_array_equal(report["cbf_action"], report["rl_action"])
     assert report["max_violation"] > 0.0 and report["ttcbf_residual"] < 0.0
+
+
+@pytest.mark.parametrize("backend", ["fast", "cvxpy"])
+def test_soft_stage_keeps_speed_for_a_car_closing_in_from_behind(backend):
+    """
+    A car closing in from behind at 15 m/s on an ego at 2 m/s (paper rows): only rows that braking makes worse are
+    violated, so braking cannot improve on u_RL (a = 0). Before issue 23 (item 3) u_RL went through as it is; now the
+    soft stage takes the action of the box that breaks no row more and their total less: full throttle, straight on.
+    """
+    env = dict(ego_state=(0.0, 0.0, 2.0, 0.0), vehicles=((-8.0, 0.0, 0.0, 15.0),), dt=0.1)
+    report = filtered_step(SyntheticSceneEnv(**env), [0.0, 0.0], backend)
+    assert report["stage"] == "soft" and report["executed"] == "cbf-unsafe" and report["intervened"]
+    np.testing.assert_allclose(report["executed_action"], [1.0, 0.0])
+    scene = SyntheticSceneEnv(**env).scene()
+    flt = SafetyFilter(constraints="paper")
+    rows, _ = flt.rows(scene)
+    margin = flt.margin(scene.dt, 0.0)
+    before, after = (np.minimum(rows.values(np.array([a, 0.0])) - margin, 0.0) for a in (-1.0, 3.0))  # u_RL, full
+    assert np.all(after >= before) and after.sum() > before.sum()  # no row worse, the total better
 
 
 def test_soft_stage_that_brakes_is_labelled_cbf_unsafe_and_hard_stage_cbf():

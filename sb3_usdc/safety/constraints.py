@@ -273,6 +273,11 @@ class TTCBFRows:
         """``g(u)`` at ``action = [a_lon, tan(delta_f)]``, shape (k,)."""
         return self.coefficients @ _monomials(action[0], action[1])
 
+    def values_at(self, actions: np.ndarray) -> np.ndarray:
+        """``g(u)`` at every row of ``actions`` (shape (m, 2), ``[a_lon, tan(delta_f)]``), shape (k, m)."""
+        a, t = actions[:, 0], actions[:, 1]
+        return self.coefficients @ np.stack([np.ones_like(a), a, t, a * t, t * t])
+
     def gradients(self, action: np.ndarray) -> np.ndarray:
         """Gradient of ``g`` w.r.t. ``u = [a_lon, tan(delta_f)]`` at ``action``, shape (k, 2)."""
         a, t = action[0], action[1]

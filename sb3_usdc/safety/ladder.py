@@ -58,6 +58,8 @@ SOFT_STEERINGS = ("road", "rl")
 STAGES = ("none", "hard", "relaxed", "soft", "emergency")
 LEAST_VIOLATION_SPEED = 1.0
 """Speed (m/s) from which the soft stage steers to break the road rows least where no steering meets them."""
+PARETO_GRID = 41
+"""Lattice points per input of the search for an action better than a raw ``u_RL`` (:func:`pareto_improvement`)."""
 
 
 def least_violation_steering(
@@ -88,6 +90,38 @@ def least_violation_steering(
     # equal up to rounding (rows nearly independent of the steering, e.g. at rest): the nearest to the preferred
     least = violation <= violation.min() + 1e-9 * (1.0 + violation.min())
     return float(points[least][np.argmin(np.abs(points[least] - preferred))])
+
+
+def pareto_improvement(
+    rows: TTCBFRows, target: np.ndarray, low: np.ndarray, high: np.ndarray, margin: float, norms: np.ndarray, grid: int
+) -> np.ndarray | None:
+    """
+    An action that breaks the exact rows ``g_i(u) >= margin`` less than ``target`` does, in every row's sense: of the
+    points of a ``grid x grid`` lattice of the box ``[low, high]``, those that make no row's violation worse than
+    at ``target``, the one of the smallest total violation (normalised by ``norms``, the rows' gradient norms at
+    ``target``), the nearest to ``target`` among equal ones. A search, exact to the lattice: the rows are quadratic
+    in ``u`` and the problem is small (2 inputs), so no solver is trusted with it.
+
+    :param rows: the exact TTCBF rows
+    :param target: the action to improve on (the clipped ``u_RL``), QP units
+    :param low: lower end of the box (QP units)
+    :param high: upper end
+    :param margin: the stages' margin (``W(0)`` at the soft stage)
+    :param norms: the rows' gradient norms (the filter's normalisation), shape (k,)
+    :param grid: lattice points per input
+    :return: the action, or None where no lattice point lowers the total violation by more than 1e-9 of it
+    """
+    a, t = np.meshgrid(np.linspace(low[0], high[0], grid), np.linspace(low[1], high[1], grid))
+    points = np.column_stack([a.ravel(), t.ravel()])
+    violation = np.maximum(0.0, -(rows.values_at(np.vstack([points, target])) - margin) / norms[:, None])
+    own, violation = violation[:, -1], violation[:, :-1]
+    total, own_total = violation.sum(axis=0), own.sum()
+    no_worse = np.all(violation <= own[:, None] + 1e-12, axis=0) & np.all(np.isfinite(violation), axis=0)
+    if not np.isfinite(own_total) or not np.any(no_worse) or total[no_worse].min() >= own_total * (1.0 - 1e-9):
+        return None
+    best = no_worse & (total <= total[no_worse].min() + 1e-9 * own_total)
+    candidates = points[best]
+    return candidates[np.argmin(np.sum((candidates - target) ** 2, axis=1))]
 
 
 def make_backend(name: str, n_rows: int, soft_penalty: float = 100.0) -> ExactQP | CvxpyQP | DaqpQP:
@@ -339,13 +373,32 @@ class InfeasibilityLadder:
                     u = soft_high
                 elif at_emergency <= at_u:
                     u = emergency
-                return self._clear_or(problem, u, "soft", plain, log)
+                u = self._clear_or(problem, u, plain, log)
+                if np.array_equal(u, target):
+                    u = self._better_than_rl(problem, log)
+                return self._outcome(problem, u, "soft", problem.w_plain, linear, 1)
             log.statuses.append("soft:rejected")
-        return self._clear_or(problem, emergency, "emergency", plain, log)
+        u = self._clear_or(problem, emergency, plain, log)
+        return self._outcome(problem, u, "emergency" if u is emergency else "soft", problem.w_plain, linear, 1)
 
-    def _clear_or(
-        self, problem: LadderProblem, braking: np.ndarray, stage: str, plain: np.ndarray, log: SolveLog
-    ) -> StageOutcome:
+    def _better_than_rl(self, problem: LadderProblem, log: SolveLog) -> np.ndarray:
+        """
+        Where braking cannot improve on ``u_RL``: the action of the box that breaks no exact row more than ``u_RL``
+        and their total less (:func:`pareto_improvement`, margin ``W(0)``), e.g. steering back towards the lane or
+        keeping speed for a vehicle closing in from behind; ``u_RL`` itself where none does.
+        """
+        target = problem.target
+        if self._outcome(problem, target, "soft", problem.w_plain, problem.linear, 1).meets_rows:
+            return target
+        better = pareto_improvement(
+            problem.rows, target, problem.low, problem.high, problem.w_plain, problem.linear.norms, PARETO_GRID
+        )
+        if better is None:
+            return target
+        log.statuses.append("soft:pareto")
+        return better
+
+    def _clear_or(self, problem: LadderProblem, braking: np.ndarray, plain: np.ndarray, log: SolveLog) -> np.ndarray:
         """
         ``braking`` (the soft or emergency answer) or, where it breaks a clearing row and keeping moving meets the
         predicted traffic later (or never), the clearing action (module docstring, "Clearing the conflict zone").
@@ -361,8 +414,8 @@ class InfeasibilityLadder:
             t_braking, t_go = problem.contact_time(np.array([braking[0], go[0]]))
             if t_go > t_braking:
                 log.statuses.append(f"soft:clear (contact in {t_go:.2f} s, braking {t_braking:.2f} s)")
-                return self._outcome(problem, go, "soft", problem.w_plain, linear, 1)
-        return self._outcome(problem, braking, stage, problem.w_plain, linear, 1)
+                return go
+        return braking
 
     def _road_steering(self, problem: LadderProblem, plain: np.ndarray, log: SolveLog) -> float:
         """
