@@ -42,7 +42,7 @@ import torch
 from sb3_usdc.envs import ENV_ID, register_envs
 from sb3_usdc.envs.drivers import LaneFollower, RuleBasedExpert
 from sb3_usdc.safety.filter import FilterResult, SafetyFilter
-from sb3_usdc.safety.ladder import BACKENDS, LEAST_VIOLATION_SPEED, LinearRows
+from sb3_usdc.safety.ladder import BACKENDS, LEAST_VIOLATION_SPEED, LinearRows, lattice_violations
 from sb3_usdc.safety.synthetic import random_scenes
 from sb3_usdc.scene import Scene
 
@@ -127,11 +127,8 @@ def raw_soft_evidence(flt: SafetyFilter, scene: Scene, u_rl: np.ndarray, grid: i
     rows, _ = flt.rows(scene)
     margin = flt.margin(scene.dt, 0.0)
     norms = LinearRows.around(rows, target).norms
-    a, t = (g.ravel() for g in np.meshgrid(np.linspace(low[0], high[0], grid), np.linspace(low[1], high[1], grid)))
-    a, t = np.append(a, target[0]), np.append(t, target[1])
-    values = rows.coefficients @ np.stack([np.ones_like(a), a, t, a * t, t * t])  # g_i(u) of every lattice point
-    violation = np.maximum(0.0, -(values - margin) / norms[:, None])  # (rows, points), the last point u_RL
-    own = violation[:, -1]
+    _, lattice, own = lattice_violations(rows, target, low, high, margin, norms, grid)
+    violation = np.hstack([lattice, own[:, None]])  # (rows, points), the last point u_RL
     broken = own > flt.tol
     total, own_total = violation.sum(axis=0), own.sum()
     no_worse = np.all(violation <= own[:, None] + 1e-12, axis=0)

@@ -92,6 +92,22 @@ def least_violation_steering(
     return float(points[least][np.argmin(np.abs(points[least] - preferred))])
 
 
+def lattice_violations(
+    rows: TTCBFRows, target: np.ndarray, low: np.ndarray, high: np.ndarray, margin: float, norms: np.ndarray, grid: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """
+    The normalised violations ``max(0, -(g_i(u) - margin) / norms_i)`` of the exact rows at the points of a ``grid x
+    grid`` lattice of the box ``[low, high]`` and at ``target`` (:func:`pareto_improvement`).
+
+    :return: the lattice points, shape (grid^2, 2), their violations, shape (k, grid^2), and those of ``target``,
+        shape (k,)
+    """
+    a, t = np.meshgrid(np.linspace(low[0], high[0], grid), np.linspace(low[1], high[1], grid))
+    points = np.column_stack([a.ravel(), t.ravel()])
+    violation = np.maximum(0.0, -(rows.values_at(np.vstack([points, target])) - margin) / norms[:, None])
+    return points, violation[:, :-1], violation[:, -1]
+
+
 def pareto_improvement(
     rows: TTCBFRows, target: np.ndarray, low: np.ndarray, high: np.ndarray, margin: float, norms: np.ndarray, grid: int
 ) -> np.ndarray | None:
@@ -111,10 +127,7 @@ def pareto_improvement(
     :param grid: lattice points per input
     :return: the action, or None where no lattice point lowers the total violation by more than 1e-9 of it
     """
-    a, t = np.meshgrid(np.linspace(low[0], high[0], grid), np.linspace(low[1], high[1], grid))
-    points = np.column_stack([a.ravel(), t.ravel()])
-    violation = np.maximum(0.0, -(rows.values_at(np.vstack([points, target])) - margin) / norms[:, None])
-    own, violation = violation[:, -1], violation[:, :-1]
+    points, violation, own = lattice_violations(rows, target, low, high, margin, norms, grid)
     total, own_total = violation.sum(axis=0), own.sum()
     no_worse = np.all(violation <= own[:, None] + 1e-12, axis=0) & np.all(np.isfinite(violation), axis=0)
     if not np.isfinite(own_total) or not np.any(no_worse) or total[no_worse].min() >= own_total * (1.0 - 1e-9):
