@@ -20,8 +20,10 @@ returned because a solve failed):
    (Clarabel) for ``"cvxpy"``. The solution is accepted only if its soft objective is no worse than that of the two ends of its
    acceleration range (a certificate against solvers that report success with a wrong point), and replaced by an
    end of that range where the end is no worse. Where that end is ``u_RL`` itself (the violated rows are ones braking
-   makes worse or cannot change, or ``u_RL`` already brakes fully), ``u_RL`` is returned as it is:
-   ``intervened=False``, ``meets_rows=False``.
+   makes worse or cannot change, or ``u_RL`` already brakes fully), the action of the whole box that breaks no exact
+   row more than ``u_RL`` and their total less (:func:`pareto_improvement`, a :data:`PARETO_GRID` lattice; status
+   ``soft:pareto``: steering back towards the lane, keeping speed for a vehicle closing in from behind), and
+   ``u_RL`` as it is only where no such action exists: ``intervened=False``, ``meets_rows=False``.
 5. ``"emergency"``: full braking ``a_lon = a_min`` with the soft stage's steering. Pure numpy, it cannot fail.
 
 **Clearing the conflict zone** (issue 17, item 4; path rows only): where clearing rows are violated (a crossing
