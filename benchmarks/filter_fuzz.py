@@ -55,14 +55,15 @@ GRID = 81
 """Lattice points per input of the search for an action better than a raw soft ``u_RL`` (:func:`raw_soft_evidence`)."""
 
 
-def real_problems(n_steps: int, seed: int = 0) -> list[tuple[Scene, np.ndarray]]:
+def real_problems(n_steps: int, seed: int = 0) -> list[tuple[Scene, np.ndarray, np.ndarray]]:
     """
     ``2 * n_steps`` problems from rollouts of the intersection: each step's scene with the driver's action and with a
-    uniform random one (physical units). Drivers and policy frequencies take turns by episode.
+    uniform random one (physical units), and the step's observation (what a model's critics would read). Drivers and
+    policy frequencies take turns by episode.
     """
     register_envs()
     rng = np.random.default_rng(seed)
-    problems: list[tuple[Scene, np.ndarray]] = []
+    problems: list[tuple[Scene, np.ndarray, np.ndarray]] = []
     episode = 0
     while len(problems) < 2 * n_steps:
         name, frequency = DRIVERS[episode % len(DRIVERS)], FREQUENCIES[(episode // len(DRIVERS)) % len(FREQUENCIES)]
@@ -73,8 +74,8 @@ def real_problems(n_steps: int, seed: int = 0) -> list[tuple[Scene, np.ndarray]]
         while not done and len(problems) < 2 * n_steps:
             action = rng.uniform(-1.0, 1.0, 2) if scripted is None else scripted.predict(obs)[0]
             scene = env.unwrapped.scene()
-            problems.append((scene, scene.to_physical(action)))
-            problems.append((scene, scene.to_physical(rng.uniform(-1.0, 1.0, 2))))
+            problems.append((scene, scene.to_physical(action), obs))
+            problems.append((scene, scene.to_physical(rng.uniform(-1.0, 1.0, 2)), obs))
             obs, _, terminated, truncated, _ = env.step(np.asarray(action, dtype=np.float32))
             done = terminated or truncated
         env.close()
@@ -245,7 +246,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     start = time.perf_counter()
-    problems = [(s, u, "real") for s, u in real_problems(args.real, args.seed)]
+    problems = [(s, u, "real") for s, u, _ in real_problems(args.real, args.seed)]
     problems += [(s, u, "synthetic") for s, u in synthetic_problems(args.synthetic, args.seed)]
     print(f"{len(problems)} problems collected in {time.perf_counter() - start:.0f} s", flush=True)
     results = fuzz(problems, args.seed)
