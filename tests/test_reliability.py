@@ -94,6 +94,64 @@ def test_all_finite_on_nested_observations():
     assert all_finite(np.array([True, False])) and not all_finite(np.array([0.0, np.nan], dtype=np.float32))
 
 
+# --- 2. the back-ends decide alike where u_RL is a stage's optimum ---------------------------------------------------
+
+
+def issue_scene() -> Scene:
+    """The issue's scene: coasting at 8 m/s towards a stopped car ~33 m ahead (paper rows, margin gain 20 at p = 1):
+    the hard stage is infeasible, and u_RL = 0 meets the relaxed stage's rows."""
+    return Scene(
+        ego_state=np.array([0.0, 0.0, 8.0, 0.0]), wheelbase=3.0, ego_circle_offsets=1.5 + np.array([-5 / 3, 0.0, 5 / 3]),
+        ego_radius=1.30, obstacle_centers=np.array([[34.83, 0.0], [36.5, 0.0], [38.17, 0.0]]),
+        obstacle_radii=np.full(3, 1.30), obstacle_velocities=np.zeros((3, 2)), dt=0.2,
+    )  # fmt: skip
+
+
+class FixedSceneEnv(gym.Env):
+    """Serves one scene to the wrapper (its observation a constant); stepping does not move anything."""
+
+    observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(1,), dtype=np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+
+    def __init__(self, scene: Scene):
+        self._scene = scene
+
+    def scene(self) -> Scene:
+        return self._scene
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return np.zeros(1, dtype=np.float32), {}
+
+    def step(self, action):
+        return np.zeros(1, dtype=np.float32), 0.0, False, False, {}
+
+
+@pytest.mark.parametrize("backend", ["fast", "cvxpy"])
+def test_u_rl_that_meets_a_stage_is_returned_exactly_by_both_back_ends(backend):
+    """Clarabel returned u_RL only to ~1e-9..1e-5: intervened True, a vote, a safe u_RL labelled rl-unsafe."""
+    result = SafetyFilter(constraints="paper", margin_gain=20.0, backend=backend).solve(issue_scene(), np.zeros(2), 1.0)
+    assert (result.stage, result.intervened, result.meets_rows) == ("relaxed", False, True)
+    assert result.statuses[-1] == "relaxed:u_RL feasible"  # decided without the back-end
+    np.testing.assert_array_equal(result.action, np.zeros(2))
+
+
+def test_executed_label_agrees_between_back_ends_in_usdc_mode():
+    reports = []
+    for backend in ("fast", "cvxpy"):
+        env = HOCBFSafetyFilter(
+            FixedSceneEnv(issue_scene()), mode="usdc", estimator=ConstantEstimator(1.0, 1.0), constraints="paper",
+            margin_gain=20.0, backend=backend,
+        )  # fmt: skip
+        env.reset(seed=0)
+        reports.append(env.step(issue_scene().to_normalized(np.zeros(2)).astype(np.float32))[4]["safety"])
+    for report in reports:
+        assert (report["stage"], report["executed"], report["intervened"]) == ("relaxed", "rl", False)
+        assert np.isnan(report["vote_share"])  # no vote: u_RL met the rows
+        np.testing.assert_array_equal(report["executed_action"], report["rl_action"])
+    np.testing.assert_array_equal(reports[0]["executed_action"], reports[1]["executed_action"])
+
+
 # --- 4. vectorised filters in mode usdc are checked in the main process ----------------------------------------------
 
 
