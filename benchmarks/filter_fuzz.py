@@ -168,7 +168,7 @@ def summarise_evidence(cases: list[dict[str, Any]]) -> dict[str, Any]:
     return summary
 
 
-def fuzz(problems: list[tuple[Scene, np.ndarray, str]], seed: int = 0) -> dict[str, Any]:
+def fuzz(problems: list[tuple[Scene, np.ndarray, str]], seed: int = 0, row_sets: tuple[str, ...] = ROW_SETS) -> dict[str, Any]:
     """
     Solve every problem with both back-ends in every configuration: counts of agreement (stage and executed label),
     of stages and of raw soft ``u_RL`` (with :func:`raw_soft_evidence` for the real ones, fast back-end).
@@ -176,7 +176,7 @@ def fuzz(problems: list[tuple[Scene, np.ndarray, str]], seed: int = 0) -> dict[s
     rng = np.random.default_rng(seed + 2)
     percentiles = rng.uniform(0.0, 1.0, len(problems))
     results: dict[str, Any] = {}
-    for rows in ROW_SETS:
+    for rows in row_sets:
         for margin, gain in CONFIGS:
             key = f"{rows}/{margin}/gain{gain:g}"
             filters = {b: SafetyFilter(constraints=rows, margin_gain=gain, backend=b) for b in BACKENDS}
@@ -240,13 +240,14 @@ def main() -> None:
     parser.add_argument("--synthetic", type=int, default=2000, help="synthetic problems")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=None, help="JSON file for the results")
+    parser.add_argument("--rows", nargs="+", choices=ROW_SETS, default=list(ROW_SETS), help="row sets to fuzz")
     args = parser.parse_args()
     torch.set_num_threads(1)
     start = time.perf_counter()
     problems = [(s, u, "real") for s, u, _ in real_problems(args.real, args.seed)]
     problems += [(s, u, "synthetic") for s, u in synthetic_problems(args.synthetic, args.seed)]
     print(f"{len(problems)} problems collected in {time.perf_counter() - start:.0f} s", flush=True)
-    results = fuzz(problems, args.seed)
+    results = fuzz(problems, args.seed, tuple(args.rows))
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         summary = {"args": vars(args) | {"out": str(args.out)}, "n_problems": len(problems), "results": results}

@@ -115,10 +115,11 @@ def pareto_improvement(
 ) -> np.ndarray | None:
     """
     An action that breaks the exact rows ``g_i(u) >= margin`` less than ``target`` does, in every row's sense: of the
-    points of a ``grid x grid`` lattice of the box ``[low, high]``, those that make no row's violation worse than
-    at ``target``, the one of the smallest total violation (normalised by ``norms``, the rows' gradient norms at
-    ``target``), the nearest to ``target`` among equal ones. A search, exact to the lattice: the rows are quadratic
-    in ``u`` and the problem is small (2 inputs), so no solver is trusted with it.
+    points of two ``grid x grid`` lattices, one of the box ``[low, high]`` and one of the box a twentieth of its size
+    around ``target`` (where the actions that make no row worse are often a thin sliver next to ``target``), those
+    that make no row's violation worse than at ``target``, the one of the smallest total violation (normalised by
+    ``norms``, the rows' gradient norms at ``target``), the nearest to ``target`` among equal ones. A search, exact to
+    the lattices: the rows are quadratic in ``u`` and the problem is small (2 inputs), so no solver is trusted with it.
 
     :param rows: the exact TTCBF rows
     :param target: the action to improve on (the clipped ``u_RL``), QP units
@@ -129,7 +130,12 @@ def pareto_improvement(
     :param grid: lattice points per input
     :return: the action, or None where no lattice point lowers the total violation by more than 1e-9 of it
     """
+    near = (high - low) / 40.0
     points, violation, own = lattice_violations(rows, target, low, high, margin, norms, grid)
+    local_points, local, _ = lattice_violations(
+        rows, target, np.maximum(low, target - near), np.minimum(high, target + near), margin, norms, grid
+    )
+    points, violation = np.vstack([points, local_points]), np.hstack([violation, local])
     total, own_total = violation.sum(axis=0), own.sum()
     no_worse = np.all(violation <= own[:, None] + 1e-12, axis=0) & np.all(np.isfinite(violation), axis=0)
     if not np.isfinite(own_total) or not np.any(no_worse) or total[no_worse].min() >= own_total * (1.0 - 1e-9):
