@@ -571,6 +571,10 @@ def test_soft_stage_stays_well_scaled_with_unreachable_rows():
     assert "soft:pareto" in statuses
     np.testing.assert_allclose(outcome.u, [HIGH[0], 0.5])  # the nearest steering to u_RL's that meets its row
     assert outcome.max_violation == pytest.approx(1e6 - HIGH[0]) and not outcome.meets_rows
+    # (nearly) at rest no search: the rows' input terms are then those of a car that could roll backwards
+    outcome = linear_ladder(flt, matrix, rhs, np.zeros(2, dtype=bool), target, statuses := [], speed=0.5)
+    assert "soft:pareto" not in statuses
+    np.testing.assert_array_equal(outcome.u, target)
 
 
 def test_least_violation_steering_on_hand_made_rows():

@@ -22,8 +22,9 @@ returned because a solve failed):
    end of that range where the end is no worse. Where that end is ``u_RL`` itself (the violated rows are ones braking
    makes worse or cannot change, or ``u_RL`` already brakes fully), the action of the whole box that breaks no exact
    row more than ``u_RL`` and their total less (:func:`pareto_improvement`, a :data:`PARETO_GRID` lattice; status
-   ``soft:pareto``: steering back towards the lane, keeping speed for a vehicle closing in from behind), and
-   ``u_RL`` as it is only where no such action exists: ``intervened=False``, ``meets_rows=False``.
+   ``soft:pareto``: steering back towards the lane, keeping speed for a vehicle closing in from behind) when the ego
+   moves at :data:`LEAST_VIOLATION_SPEED` or more, and ``u_RL`` as it is where no such action exists or the ego is
+   (nearly) at rest: ``intervened=False``, ``meets_rows=False``.
 5. ``"emergency"``: full braking ``a_lon = a_min`` with the soft stage's steering. Pure numpy, it cannot fail.
 
 **Clearing the conflict zone** (issue 17, item 4; path rows only): where clearing rows are violated (a crossing
@@ -409,6 +410,11 @@ class InfeasibilityLadder:
         keeping speed for a vehicle closing in from behind; ``u_RL`` itself where none does.
         """
         target = problem.target
+        if problem.speed < LEAST_VIOLATION_SPEED:
+            # at (nearly) rest the rows see the inputs only through their dt^2 terms, where a negative acceleration
+            # moves the ego backwards, which the car does not do: the search then brakes with full lock and holds
+            # the ego for good (census: 4 more frozen left turns in 200)
+            return target
         if self._outcome(problem, target, "soft", problem.w_plain, problem.linear, 1).meets_rows:
             return target
         better = pareto_improvement(
