@@ -34,7 +34,7 @@ EPISODE_DIGESTS = {
     ("model", "straight", "direct"): "8db852c0038ec3c3",
     ("model", "right", "direct"): "89dcb8beb4e51c7d",
 }
-TRAINING_DIGESTS = {"usdc-attention-filter": "23298baa504f70a8", "dsac-mlp": "28e93efb2fe9777f"}
+TRAINING_DIGESTS = {"usdc-attention-filter": "2b6db689bb58dd8a", "dsac-mlp": "28e93efb2fe9777f"}
 
 
 class _Digest:
@@ -142,4 +142,4 @@ if __name__ == "__main__":
     for key in EPISODE_DIGESTS:
         print(f"    {key!r}: {episode_digest(*key, model=loaded)!r},")
     print("}")
-    print("TRAINING_DIGESTS = {'usdc-attention-filter': '23298baa504f70a8', 'dsac-mlp': '28e93efb2fe9777f'}")
+    print(f"TRAINING_DIGESTS = { {case: training_digest(case) for case in TRAINING_DIGESTS}!r}")
