@@ -422,6 +422,8 @@ def linear_ladder(
     statuses: list | None = None,
     speed: float = 8.0,
     lane: np.ndarray | None = None,
+    clearing: np.ndarray | None = None,
+    contact_time=None,
 ) -> StageOutcome:
     """
     The ladder on rows that are linear in u, ``g_i(u) = A_i u - b_i`` (no margin), over the box LOW, HIGH; ``lane``
@@ -429,9 +431,10 @@ def linear_ladder(
     """
     rows = TTCBFRows(h=np.ones(len(rhs)), coefficients=np.column_stack([-rhs, matrix, np.zeros((len(rhs), 2))]))
     lane = np.zeros(len(rhs), dtype=bool) if lane is None else lane
+    clearing = np.zeros(len(rhs), dtype=bool) if clearing is None else clearing
     problem = LadderProblem(
-        rows=rows, linear=LinearRows.around(rows, target), road=road, lane=lane, low=LOW, high=HIGH, target=target,
-        w_full=0.0, w_plain=0.0, speed=speed,
+        rows=rows, linear=LinearRows.around(rows, target), road=road, lane=lane, clearing=clearing, low=LOW, high=HIGH,
+        target=target, w_full=0.0, w_plain=0.0, speed=speed, contact_time=contact_time,
     )  # fmt: skip
     log = SolveLog()
     outcome = flt.ladder.run(problem, log)
@@ -563,8 +566,15 @@ def test_soft_stage_stays_well_scaled_with_unreachable_rows():
     target = np.array([2.0, 0.0])
     outcome = linear_ladder(flt, matrix, rhs, np.zeros(2, dtype=bool), target, statuses := [])
     assert outcome.stage == "soft", statuses
-    np.testing.assert_array_equal(outcome.u, target)  # never above the acceleration of u_RL, its steering kept
-    assert outcome.max_violation == pytest.approx(1e6 - 2.0) and not outcome.meets_rows
+    # braking cannot improve on u_RL; the action of the box that breaks no row more (full throttle, the steering row
+    # met): both rows' violations lower, finite
+    assert "soft:pareto" in statuses
+    np.testing.assert_allclose(outcome.u, [HIGH[0], 0.5])  # the nearest steering to u_RL's that meets its row
+    assert outcome.max_violation == pytest.approx(1e6 - HIGH[0]) and not outcome.meets_rows
+    # (nearly) at rest no search: the rows' input terms are then those of a car that could roll backwards
+    outcome = linear_ladder(flt, matrix, rhs, np.zeros(2, dtype=bool), target, statuses := [], speed=0.5)
+    assert "soft:pareto" not in statuses
+    np.testing.assert_array_equal(outcome.u, target)
 
 
 def test_least_violation_steering_on_hand_made_rows():
@@ -593,3 +603,22 @@ def test_soft_stage_steers_to_break_the_road_rows_least_where_none_can_be_met(ba
     assert moving.stage == "soft" and moving.u[1] == pytest.approx(HIGH[1])
     creeping = linear_ladder(flt, matrix, rhs, road, target, speed=0.5)  # below LEAST_VIOLATION_SPEED: u_RL's
     assert creeping.stage == "soft" and creeping.u[1] == pytest.approx(-0.5)
+
+
+def test_soft_stage_keeps_moving_out_of_a_conflict_only_where_that_meets_the_traffic_later():
+    """A clearing row (a >= 2) against a car ahead (a <= -1): brake, unless keeping moving meets the traffic later."""
+    flt = SafetyFilter()
+    matrix, rhs = np.array([[-1.0, 0.0], [1.0, 0.0]]), np.array([1.0, 2.0])
+    road, clearing = np.zeros(2, dtype=bool), np.array([False, True])
+    target = np.array([0.5, 0.1])
+    later = lambda accelerations: np.where(np.asarray(accelerations) > 0.5, np.inf, 1.0)  # noqa: E731
+    sooner = lambda accelerations: np.where(np.asarray(accelerations) > 0.5, 0.5, 1.0)  # noqa: E731
+    statuses = []
+    outcome = linear_ladder(flt, matrix, rhs, road, target, statuses, clearing=clearing, contact_time=later)
+    assert outcome.stage == "soft"
+    np.testing.assert_allclose(outcome.u, [2.0, 0.1])  # the least acceleration that meets the clearing row
+    assert any(status.startswith("soft:clear") for status in statuses)
+    for contact_time in (sooner, None):  # the car ahead is met sooner, or no contact model (the paper's rows)
+        outcome = linear_ladder(flt, matrix, rhs, road, target, clearing=clearing, contact_time=contact_time)
+        assert outcome.stage == "soft"
+        np.testing.assert_allclose(outcome.u, [-1.0, 0.1], atol=1e-6)  # braking for the car ahead, as before

@@ -20,9 +20,22 @@ returned because a solve failed):
    (Clarabel) for ``"cvxpy"``. The solution is accepted only if its soft objective is no worse than that of the two ends of its
    acceleration range (a certificate against solvers that report success with a wrong point), and replaced by an
    end of that range where the end is no worse. Where that end is ``u_RL`` itself (the violated rows are ones braking
-   makes worse or cannot change, or ``u_RL`` already brakes fully), ``u_RL`` is returned as it is:
-   ``intervened=False``, ``meets_rows=False``.
+   makes worse or cannot change, or ``u_RL`` already brakes fully), the action of the whole box that breaks no exact
+   row more than ``u_RL`` and their total less (:func:`pareto_improvement`, a :data:`PARETO_GRID` lattice; status
+   ``soft:pareto``: steering back towards the lane, keeping speed for a vehicle closing in from behind) when the ego
+   moves at :data:`LEAST_VIOLATION_SPEED` or more, and ``u_RL`` as it is where no such action exists or the ego is
+   (nearly) at rest: ``intervened=False``, ``meets_rows=False``.
 5. ``"emergency"``: full braking ``a_lon = a_min`` with the soft stage's steering. Pure numpy, it cannot fail.
+
+**Clearing the conflict zone** (issue 17, item 4; path rows only): where clearing rows are violated (a crossing
+vehicle will sweep the ego's path where the ego can no longer stop before it, :meth:`~sb3_usdc.safety.path_rows.
+PathRows.clearing`), braking, the answer of stages 4 and 5, stops the ego in that vehicle's way. The ladder then also
+tries keeping moving: the least acceleration in ``[a_RL, a_max]`` that meets every clearing row (``a_max`` where none
+does), with the same steering, and executes it (stage ``"soft"``, status ``soft:clear``) where, held along the path,
+it meets the predicted traffic later than the braking answer held (or never within the prediction horizon:
+:meth:`~sb3_usdc.safety.path_rows.PathRows.first_contact`): continuing is then the safer of the two. A vehicle ahead
+that the ego would run into counts like the one that would sweep it, so the ladder never trades one for the other
+blindly; on a tie it brakes.
 
 A solution is accepted when its status is ``"optimal"`` or ``"inaccurate"``, it is finite, inside the box (to
 ``tol``) and, for the hard stages, violates no linear row by more than ``tol`` and no exact row by more than ``tol``
@@ -31,6 +44,7 @@ A solution is accepted when its status is ``"optimal"`` or ``"inaccurate"``, it 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -47,6 +61,8 @@ SOFT_STEERINGS = ("road", "rl")
 STAGES = ("none", "hard", "relaxed", "soft", "emergency")
 LEAST_VIOLATION_SPEED = 1.0
 """Speed (m/s) from which the soft stage steers to break the road rows least where no steering meets them."""
+PARETO_GRID = 41
+"""Lattice points per input of the search for an action better than a raw ``u_RL`` (:func:`pareto_improvement`)."""
 
 
 def least_violation_steering(
@@ -77,6 +93,57 @@ def least_violation_steering(
     # equal up to rounding (rows nearly independent of the steering, e.g. at rest): the nearest to the preferred
     least = violation <= violation.min() + 1e-9 * (1.0 + violation.min())
     return float(points[least][np.argmin(np.abs(points[least] - preferred))])
+
+
+def lattice_violations(
+    rows: TTCBFRows, target: np.ndarray, low: np.ndarray, high: np.ndarray, margin: float, norms: np.ndarray, grid: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """
+    The normalised violations ``max(0, -(g_i(u) - margin) / norms_i)`` of the exact rows at the points of a ``grid x
+    grid`` lattice of the box ``[low, high]`` and at ``target`` (:func:`pareto_improvement`).
+
+    :return: the lattice points, shape (grid^2, 2), their violations, shape (k, grid^2), and those of ``target``,
+        shape (k,)
+    """
+    a, t = np.meshgrid(np.linspace(low[0], high[0], grid), np.linspace(low[1], high[1], grid))
+    points = np.column_stack([a.ravel(), t.ravel()])
+    violation = np.maximum(0.0, -(rows.values_at(np.vstack([points, target])) - margin) / norms[:, None])
+    return points, violation[:, :-1], violation[:, -1]
+
+
+def pareto_improvement(
+    rows: TTCBFRows, target: np.ndarray, low: np.ndarray, high: np.ndarray, margin: float, norms: np.ndarray, grid: int
+) -> np.ndarray | None:
+    """
+    An action that breaks the exact rows ``g_i(u) >= margin`` less than ``target`` does, in every row's sense: of the
+    points of two ``grid x grid`` lattices, one of the box ``[low, high]`` and one of the box a twentieth of its size
+    around ``target`` (where the actions that make no row worse are often a thin sliver next to ``target``), those
+    that make no row's violation worse than at ``target``, the one of the smallest total violation (normalised by
+    ``norms``, the rows' gradient norms at ``target``), the nearest to ``target`` among equal ones. A search, exact to
+    the lattices: the rows are quadratic in ``u`` and the problem is small (2 inputs), so no solver is trusted with it.
+
+    :param rows: the exact TTCBF rows
+    :param target: the action to improve on (the clipped ``u_RL``), QP units
+    :param low: lower end of the box (QP units)
+    :param high: upper end
+    :param margin: the stages' margin (``W(0)`` at the soft stage)
+    :param norms: the rows' gradient norms (the filter's normalisation), shape (k,)
+    :param grid: lattice points per input
+    :return: the action, or None where no lattice point lowers the total violation by more than 1e-9 of it
+    """
+    near = (high - low) / 40.0
+    points, violation, own = lattice_violations(rows, target, low, high, margin, norms, grid)
+    local_points, local, _ = lattice_violations(
+        rows, target, np.maximum(low, target - near), np.minimum(high, target + near), margin, norms, grid
+    )
+    points, violation = np.vstack([points, local_points]), np.hstack([violation, local])
+    total, own_total = violation.sum(axis=0), own.sum()
+    no_worse = np.all(violation <= own[:, None] + 1e-12, axis=0) & np.all(np.isfinite(violation), axis=0)
+    if not np.isfinite(own_total) or not np.any(no_worse) or total[no_worse].min() >= own_total * (1.0 - 1e-9):
+        return None
+    best = no_worse & (total <= total[no_worse].min() + 1e-9 * own_total)
+    candidates = points[best]
+    return candidates[np.argmin(np.sum((candidates - target) ** 2, axis=1))]
 
 
 def make_backend(name: str, n_rows: int, soft_penalty: float = 100.0) -> ExactQP | CvxpyQP | DaqpQP:
@@ -131,6 +198,11 @@ class LadderProblem:
     :param linear: ``rows`` linearised around ``target``
     :param road: True for road rows, shape (k,)
     :param lane: True for the lane-corridor rows among them (``constraints="path"``), shape (k,)
+    :param clearing: True for the clearing rows (``constraints="path"``: a conflict the ego can no longer stop
+        before, cleared only by keeping moving; :meth:`~sb3_usdc.safety.path_rows.PathRows.clearing`), shape (k,)
+    :param contact_time: ``accelerations -> times``: the first predicted contact with the traffic (s, ``inf``: none
+        within the prediction horizon) of the ego holding each longitudinal acceleration along its path
+        (:meth:`~sb3_usdc.safety.path_rows.PathRows.first_contact`); None: no clearing (the paper's rows)
     :param low: the QP box with the filter's steering limits (:meth:`SafetyFilter.steering_limits`)
     :param high: upper end of that box
     :param target: the clipped ``u_RL``
@@ -143,12 +215,14 @@ class LadderProblem:
     linear: LinearRows
     road: np.ndarray
     lane: np.ndarray
+    clearing: np.ndarray
     low: np.ndarray
     high: np.ndarray
     target: np.ndarray
     w_full: float
     w_plain: float
     speed: float
+    contact_time: Callable[[np.ndarray], np.ndarray] | None = None
 
 
 @dataclass(frozen=True)
@@ -321,9 +395,54 @@ class InfeasibilityLadder:
                     u = soft_high
                 elif at_emergency <= at_u:
                     u = emergency
+                u = self._clear_or(problem, u, plain, log)
+                if np.array_equal(u, target):
+                    u = self._better_than_rl(problem, log)
                 return self._outcome(problem, u, "soft", problem.w_plain, linear, 1)
             log.statuses.append("soft:rejected")
-        return self._outcome(problem, emergency, "emergency", problem.w_plain, linear, 1)
+        u = self._clear_or(problem, emergency, plain, log)
+        return self._outcome(problem, u, "emergency" if u is emergency else "soft", problem.w_plain, linear, 1)
+
+    def _better_than_rl(self, problem: LadderProblem, log: SolveLog) -> np.ndarray:
+        """
+        Where braking cannot improve on ``u_RL``: the action of the box that breaks no exact row more than ``u_RL``
+        and their total less (:func:`pareto_improvement`, margin ``W(0)``), e.g. steering back towards the lane or
+        keeping speed for a vehicle closing in from behind; ``u_RL`` itself where none does.
+        """
+        target = problem.target
+        if problem.speed < LEAST_VIOLATION_SPEED:
+            # at (nearly) rest the rows see the inputs only through their dt^2 terms, where a negative acceleration
+            # moves the ego backwards, which the car does not do: the search then brakes with full lock and holds
+            # the ego for good (census: 4 more frozen left turns in 200)
+            return target
+        if self._outcome(problem, target, "soft", problem.w_plain, problem.linear, 1).meets_rows:
+            return target
+        better = pareto_improvement(
+            problem.rows, target, problem.low, problem.high, problem.w_plain, problem.linear.norms, PARETO_GRID
+        )
+        if better is None:
+            return target
+        log.statuses.append("soft:pareto")
+        return better
+
+    def _clear_or(self, problem: LadderProblem, braking: np.ndarray, plain: np.ndarray, log: SolveLog) -> np.ndarray:
+        """
+        ``braking`` (the soft or emergency answer) or, where it breaks a clearing row and keeping moving meets the
+        predicted traffic later (or never), the clearing action (module docstring, "Clearing the conflict zone").
+
+        :param plain: the normalised right-hand sides of every row with the margin ``W(0)``
+        """
+        linear = problem.linear
+        clearing = problem.clearing & (linear.matrix[:, 0] > 0.0)
+        if problem.contact_time is not None and row_violation(linear.matrix[clearing], plain[clearing], braking) > self.tol:
+            # each clearing row is a lower bound on the acceleration for the fixed steering: the least that meets all
+            needed = (plain[clearing] - linear.matrix[clearing, 1] * braking[1]) / linear.matrix[clearing, 0]
+            go = np.array([np.clip(np.max(needed), problem.target[0], problem.high[0]), braking[1]])
+            t_braking, t_go = problem.contact_time(np.array([braking[0], go[0]]))
+            if t_go > t_braking:
+                log.statuses.append(f"soft:clear (contact in {t_go:.2f} s, braking {t_braking:.2f} s)")
+                return go
+        return braking
 
     def _road_steering(self, problem: LadderProblem, plain: np.ndarray, log: SolveLog) -> float:
         """
