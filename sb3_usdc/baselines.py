@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 import yaml
 
@@ -53,6 +54,24 @@ BASELINES = {
     "usdc": ("usdc", "usdc.yml", "usdc"),
     "dir-cbf": ("usdc", "usdc.yml", "direct"),
 }
+PAPER_NAMES = {"pure-dsac": "Pure-DSAC", "dsac": "DSAC", "usdc-nocbf": "USDC w/o CBF", "usdc": "USDC", "dir-cbf": "Dir-CBF"}
+"""The methods' names in the paper's Table I (the keys of :data:`sb3_usdc.metrics.PAPER_TABLE_I`)."""
+
+
+def hyperparameters(name: str, conf_dir: Path = HYPERPARAMS) -> dict[str, Any]:
+    """
+    The intersection's section of baseline ``name``'s YAML file (``dir-cbf``: the ``usdc`` runs' file).
+
+    :param name: one of :data:`BASELINES`
+    :param conf_dir: folder of the YAML files
+    :raises ValueError: for an unknown name or a missing file
+    """
+    if name not in BASELINES:
+        raise ValueError(f"unknown baseline {name!r}, expected one of {sorted(BASELINES)}")
+    path = conf_dir / BASELINES[name][1]
+    if not path.is_file():
+        raise ValueError(f"{path} not found: pass --conf-dir, the folder of the YAML files")
+    return yaml.safe_load(path.read_text())[ENV_ID]
 
 
 def zoo_arguments(name: str, seed: int, steps: int | None, conf_dir: Path = HYPERPARAMS, demonstrations: int = 0) -> list[str]:
@@ -65,20 +84,17 @@ def zoo_arguments(name: str, seed: int, steps: int | None, conf_dir: Path = HYPE
     :param conf_dir: folder of the YAML files
     :param demonstrations: episodes of expert demonstrations mixed into every batch (0: none, the paper's setting)
     """
-    if name not in BASELINES:
-        raise ValueError(f"unknown baseline {name!r}, expected one of {sorted(BASELINES)}")
     if name == "dir-cbf":
         raise ValueError("dir-cbf is not trained on its own: it evaluates the usdc runs with --filter-mode direct")
+    settings = hyperparameters(name, conf_dir)
     algo, conf, _ = BASELINES[name]
-    if not (conf_dir / conf).is_file():
-        raise ValueError(f"{conf_dir / conf} not found: pass --conf-dir, the folder of the YAML files")
     args = ["--algo", algo, "--env", "sb3_usdc/Intersection-v0", "--conf-file", str(conf_dir / conf), "--seed", str(seed)]
     if steps:
         args += ["-n", str(steps)]
     if demonstrations < 0:
         raise ValueError(f"demonstrations must be >= 0, got {demonstrations}")
     if demonstrations:
-        callbacks = yaml.safe_load((conf_dir / conf).read_text())[ENV_ID].get("callback") or []
+        callbacks = settings.get("callback") or []
         callbacks = callbacks if isinstance(callbacks, list) else [callbacks]
         demo = {"sb3_usdc.common.demonstrations.DemonstrationCallback": {"n_episodes": demonstrations}}
         args += ["-params", f"callback:{[*callbacks, demo]!r}"]  # rl-zoo3 evaluates the value

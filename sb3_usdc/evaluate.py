@@ -157,6 +157,43 @@ def load_model(path: str, algo: str) -> Any:
     return ALGORITHMS[algo].load(path, device="cpu", buffer_size=1)
 
 
+def evaluation_record(
+    name: str,
+    runs: dict[str, list[EpisodeResult]],
+    policy: str,
+    filter_mode: str,
+    episodes: int,
+    seed: int,
+    tasks: tuple[str, ...] = TASKS,
+) -> dict[str, Any]:
+    """
+    The JSON record of an evaluation, one seed per run: what ``--table`` reads.
+
+    :param name: the method's name in the table
+    :param runs: ``{zip (or scripted policy): its test episodes}``, one entry per training seed
+    :param policy: the algorithm (``usdc``, ``dsac``) or the scripted driver's name
+    :param filter_mode: the safety filter's mode at test
+    :param episodes: test episodes per task
+    :param seed: reset seed of the first episode of every task
+    :param tasks: the tasks evaluated
+    :return: the settings, ``table`` (:func:`~sb3_usdc.metrics.aggregate_seeds`) and ``per_seed`` (one
+        :func:`~sb3_usdc.metrics.table_rows` per run)
+    """
+    per_seed = [table_rows(results) for results in runs.values()]
+    return {
+        "name": name,
+        "n_seeds": len(runs),
+        "models": list(runs),
+        "algo": policy,
+        "filter_mode": filter_mode,
+        "episodes_per_task": episodes,
+        "seed": seed,
+        "tasks": list(tasks),
+        "table": aggregate_seeds(per_seed),
+        "per_seed": per_seed,
+    }
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("models", nargs="*", help="one zip per training seed")
@@ -201,37 +238,26 @@ def main(argv: list[str] | None = None) -> None:
             not args.no_progress,
             make_policy=driver,
         )
-        episodes, per_seed = {args.policy: results}, [table_rows(results)]
-        args.models = [args.policy]
+        episodes = {args.policy: results}
         out = args.out or Path(f"{args.policy}_eval_{args.filter_mode}")
     elif not args.models:
         parser.error("give model zips to evaluate, or --table JSON files, or --policy expert")
     else:
         name = args.name or f"{args.algo} (filter {args.filter_mode})"
-        episodes, per_seed = {}, []
+        episodes = {}
         for path in args.models:
             model = load_model(path, args.algo)
             results = evaluate_model(
                 model, args.episodes, args.seed, args.filter_mode, tuple(args.tasks), args.env_config, not args.no_progress
             )
             episodes[path] = results
-            per_seed.append(table_rows(results))
         out = args.out or Path(args.models[0]).with_suffix("").with_name(
             f"{Path(args.models[0]).stem}_eval_{args.filter_mode}"
         )
-    table = aggregate_seeds(per_seed)
-    record = {
-        "name": name,
-        "n_seeds": len(args.models),
-        "models": args.models,
-        "algo": args.algo if args.policy == "model" else args.policy,
-        "filter_mode": args.filter_mode,
-        "episodes_per_task": args.episodes,
-        "seed": args.seed,
-        "table": table,
-    }
+    policy = args.algo if args.policy == "model" else args.policy
+    record = evaluation_record(name, episodes, policy, args.filter_mode, args.episodes, args.seed, tuple(args.tasks))
     csv_path, json_path = write_results(out, episodes, record)
-    print(format_table({name: table}, {name: len(args.models)}))
+    print(format_table({name: record["table"]}, {name: record["n_seeds"]}))
     print(f"\nepisodes: {csv_path}\ntable: {json_path}")
 
 

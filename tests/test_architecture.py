@@ -31,6 +31,8 @@ LAYERS = (
         "sb3_usdc.evaluation",
         "sb3_usdc.evaluate",
         "sb3_usdc.baselines",
+        "sb3_usdc.grid",
+        "sb3_usdc.table1",
         "sb3_usdc.plots",
         "sb3_usdc.experts",
         "sb3_usdc.__main__",
