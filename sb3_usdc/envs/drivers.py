@@ -13,11 +13,17 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 from highway_env import utils
+from highway_env.vehicle.kinematics import Vehicle
 
 from sb3_usdc.envs.junction import RoutePath
 from sb3_usdc.envs.road import BOX_HALF_SIZE
 from sb3_usdc.envs.traffic import (
     CIRCLE_OFFSETS,
+    MERGE_HEADWAY,
+    PATH_HALF_WIDTH,
+    STOP_BRAKING,
+    STOP_LINE_GAP,
+    foe_occupancy,
     has_right_of_way,
     idm_acceleration,
     is_committed,
@@ -25,7 +31,7 @@ from sb3_usdc.envs.traffic import (
     predicted_circles,
     zone_conflict,
 )
-from sb3_usdc.geometry import to_normalized
+from sb3_usdc.geometry import to_normalized, travel_time
 
 ROUTE_MATCH_DISTANCE = 1.5
 """A vehicle inside the box drives a route whose centre line is within this distance of its centre (m)..."""
@@ -33,6 +39,22 @@ ROUTE_MATCH_HEADING = np.radians(30.0)
 """... and whose heading is within this angle of its own (rad)."""
 HELD_SPEED = 1.0
 """A foe slower than this at its stop line that must give way to a third vehicle is expected to stay (m/s)."""
+CLEARING_MARGIN = 0.5
+"""A vehicle crossing the ego's path ahead is no obstacle when it will have left the path this long before the ego can
+reach it (s) ..."""
+CLEARING_SPEED = 1.0
+"""... and crosses faster than this (m/s)."""
+HARD_BRAKING = 8.0
+"""The hardest braking of any car (m/s^2): a crossing car that could not stop before leaving the ego's path even so
+leaves it."""
+TIMING_SPEED = 1.0
+"""The ego times its arrival at the waiting point only when faster than this (m/s)."""
+WAITING_SPEED = 2.5
+"""A foe slower than this (m/s) ..."""
+WAITING_DISTANCE = 7.0
+"""... whose front is within this distance of its stop point, and that can still stop, waits at its stop line and gives
+way to an ego already inside the box (m): the traffic's rule (``traffic.UNEXPECTED_SPEED``, 3 m/s) with a margin; so
+close to the line the IDM cannot take it past 3 m/s before it stops."""
 
 
 class ScriptedDriver:
@@ -145,28 +167,40 @@ class LaneFollower(ScriptedDriver):
 class RuleBasedExpert(ScriptedDriver):
     """
     Rule-based expert: pure pursuit along the route, the IDM towards whatever is in its way, and gap acceptance at
-    the stop line.
+    a waiting point just before the first conflict zone of its route.
 
     * **In the way**: every vehicle with a circle on the ego's path ahead, and vehicles inside the box at their
       constant-velocity positions up to 1.5 s ahead (``traffic.path_obstacles``).
-    * **Gap acceptance**: until it is committed (in the box, or unable to stop before it at 5 m/s^2) the ego stops at
-      its stop line while any vehicle with the right of way could occupy a conflict zone with the ego's route within
-      a second of the ego's own crossing (``traffic.zone_conflict``). A vehicle's possible routes come from the lane
-      it is on (an incoming lane allows its turns; inside the box, the routes whose centre line and heading match);
-      the right of way from road priorities (``traffic.has_right_of_way``), and anyone already committed has it.
-    * **Committed**: it keeps going; it only brakes for a vehicle physically in its way.
+    * **Creeping to the conflict point**: it does not wait at its stop line but pulls into the box up to
+      ``wait_clearance`` before the first conflict zone of its route (:meth:`wait_front`; left turn 2.5 m past the
+      line, with 1.7 m between its body and a foe on the nearest route), so that its own crossing is shorter.
+    * **Gap acceptance**: until it is committed (past the waiting point, or unable to stop before it at 5 m/s^2) it
+      stops at the waiting point while any vehicle with the right of way could occupy a conflict zone with the ego's
+      route within ``yield_margin`` of the ego's own crossing (``traffic.zone_conflict``; the ego at
+      ``crossing_acceleration`` up to ``crossing_speed``, a foe's departure at no more than its own speed, or
+      6 m/s when slower: an IDM car keeps its speed, it does not speed up to the limit to leave the zone). A vehicle's
+      possible routes come from the lane it is on (an incoming lane allows its turns; inside the box, the routes whose
+      centre line and heading match); the right of way from road priorities (``traffic.has_right_of_way``), and
+      anyone already committed has it. Two kinds of foes with the right of way are expected to stay: one waiting at
+      its stop line that must give way to a third vehicle, and, once the ego is inside the box, one waiting at its
+      stop line (slower than :data:`WAITING_SPEED`, within :data:`WAITING_DISTANCE` of it): nobody pulls out in
+      front of a car that is crossing (the traffic's rule, ``traffic.UNEXPECTED_SPEED``).
+    * **Committed**: it keeps going at full acceleration up to ``crossing_speed`` until its rear has left the box; it
+      only brakes for a vehicle physically in its way.
 
     :param env: the intersection environment (wrappers such as the safety filter are fine)
     :param speed: cruise speed (m/s); None takes the environment's ``reference_speed``
     :param jam_distance: IDM standstill gap (m)
     :param time_headway: IDM time headway (s)
-    :param comfort_acceleration: IDM acceleration ``a`` (m/s^2)
+    :param comfort_acceleration: IDM acceleration ``a`` (m/s^2), also the acceleration of its crossing
     :param comfort_deceleration: IDM comfortable deceleration ``b`` (m/s^2)
     :param perception_distance: vehicles beyond this distance are ignored (m)
     :param yield_margin: time margin between the ego's and a foe's occupancy of a conflict zone (s)
-    :param crossing_acceleration: mean acceleration the gap acceptance assumes for the ego's own crossing (m/s^2; the
-        IDM's acceleration fades as the speed nears the cruise speed)
+    :param crossing_acceleration: acceleration the gap acceptance assumes for the ego's own crossing (m/s^2; a little
+        below ``comfort_acceleration``, whose speed tracking fades near ``crossing_speed``)
     :param crossing_speed: cruise speed until the ego's rear has left the box (m/s)
+    :param wait_clearance: the ego waits with its front this far before the first conflict zone of its route (m);
+        None: at its stop line (the rule before issue 17)
     """
 
     def __init__(
@@ -179,8 +213,15 @@ class RuleBasedExpert(ScriptedDriver):
         comfort_deceleration: float = 3.0,
         perception_distance: float = 80.0,
         yield_margin: float = 0.25,
-        crossing_acceleration: float = 2.5,
+        crossing_acceleration: float = 2.8,
         crossing_speed: float = 10.0,
+        wait_clearance: float | None = 0.5,
+        timing_steps: int = 6,
+        timing_horizon: float = 3.0,
+        foe_acceleration: float = 4.0,
+        route_match_distance: float = ROUTE_MATCH_DISTANCE,
+        route_match_heading: float = ROUTE_MATCH_HEADING,
+        crossing_gain: float = 2.0,
     ) -> None:
         super().__init__(env)
         self.speed = speed
@@ -190,7 +231,13 @@ class RuleBasedExpert(ScriptedDriver):
         self.yield_margin = yield_margin
         self.crossing_acceleration = crossing_acceleration
         self.crossing_speed = crossing_speed
+        self.wait_clearance = wait_clearance
+        self.timing_steps, self.timing_horizon = timing_steps, timing_horizon
+        self.foe_acceleration = foe_acceleration
+        self.route_match_distance, self.route_match_heading = route_match_distance, route_match_heading
+        self.crossing_gain = crossing_gain
         self.yielding = False
+        self._wait_fronts: dict = {}
 
     def _others(self) -> list:
         ego = self.base.vehicle
@@ -199,6 +246,21 @@ class RuleBasedExpert(ScriptedDriver):
             for v in self.base.road.vehicles
             if v is not ego and np.linalg.norm(v.position - ego.position) < self.perception_distance
         ]
+
+    def wait_front(self) -> float:
+        """
+        Arc length where the ego's front waits for a gap (m): ``wait_clearance`` before the first conflict zone of its
+        route (the map's zones), never before its stop point; the stop point with ``wait_clearance=None``.
+        """
+        path = self.path
+        stop = path.box_entry - STOP_LINE_GAP
+        if self.wait_clearance is None:
+            return stop
+        if path.route not in self._wait_fronts:
+            zones = self.base.junction.zones
+            starts = [zone[0] for (route, _), zone in zones.items() if route == path.route]
+            self._wait_fronts[path.route] = max(min(starts, default=path.box_exit) - self.wait_clearance, stop)
+        return self._wait_fronts[path.route]
 
     def possible_routes(self, others: list) -> list[list[tuple[RoutePath, float]]]:
         """
@@ -216,40 +278,87 @@ class RuleBasedExpert(ScriptedDriver):
             if np.all(np.abs(vehicle.position) <= BOX_HALF_SIZE):
                 for row, key in enumerate(junction.keys):
                     path = junction.paths[key]
-                    if distances[row, k] < ROUTE_MATCH_DISTANCE and path.box_entry <= arcs[row, k] <= path.box_exit:
+                    if distances[row, k] < self.route_match_distance and path.box_entry <= arcs[row, k] <= path.box_exit:
                         tangent = path.tangent_at(arcs[row, k : k + 1])[0]
-                        if abs(utils.wrap_to_pi(np.arctan2(tangent[1], tangent[0]) - vehicle.heading)) < ROUTE_MATCH_HEADING:
+                        heading = np.arctan2(tangent[1], tangent[0])
+                        if abs(utils.wrap_to_pi(heading - vehicle.heading)) < self.route_match_heading:
                             keys.append(key)
             candidates.append([(junction.paths[key], float(arcs[junction.index[key], k])) for key in dict.fromkeys(keys)])
         return candidates
 
-    def must_yield(self, arc: float, speed: float, others: list, cruise: float) -> bool:
-        """Whether a vehicle with the right of way could occupy a conflict zone while the ego crosses at ``cruise``."""
+    def conflicts(self, arc: float, speed: float, others: list) -> list[tuple[float, float, float, float, bool]]:
+        """
+        The occupancies of the conflict zones with the ego's route by foes with the right of way that may use them
+        (``traffic.foe_occupancy``), less those expected to stay at their stop line.
+
+        :return: per foe and possible route, ``(enter, leave, first, last, merge)`` (zone arcs on the ego's route, the
+            foe's times there, whether the routes merge)
+        """
         path, junction = self.path, self.base.junction
+        in_box = arc + self.base.vehicle.LENGTH / 2 >= path.box_entry
         candidates = self.possible_routes(others)
+        found = []
         for k, vehicle in enumerate(others):
             foe_speed = max(float(vehicle.speed), 0.0)
             for foe_path, foe_arc in candidates[k]:
+                occupancy = foe_occupancy(junction, path, foe_path, foe_arc, foe_speed, self.foe_acceleration)
+                if occupancy is None:
+                    continue
                 committed = is_committed(foe_path, foe_arc, foe_speed)
                 if not (committed or has_right_of_way(path, arc, speed, foe_path, foe_arc, foe_speed)):
                     continue
-                if not zone_conflict(
-                    junction,
-                    path,
-                    arc,
-                    speed,
-                    foe_path,
-                    foe_arc,
-                    foe_speed,
-                    self.crossing_acceleration,
-                    self.yield_margin,
-                    cruise,
-                ):
-                    continue
+                if not committed and in_box and self._is_waiting(foe_path, foe_arc, foe_speed):
+                    continue  # it waits at its stop line and gives way to the ego in the box
                 if not committed and foe_speed < HELD_SPEED and self._is_held(k, foe_path, foe_arc, others, candidates):
                     continue  # it waits at its stop line for someone else, and will not pull out in front of the ego
-                return True
-        return False
+                found.append(occupancy)
+        return found
+
+    def plan(self, arc: float, speed: float, others: list, cruise: float) -> float | None:
+        """
+        The earliest crossing that keeps ``yield_margin`` clear of every foe's occupancy (:meth:`conflicts`): either
+        at ``crossing_acceleration`` from now (returns +inf), or braking at a constant rate to the waiting point and
+        crossing at ``crossing_acceleration`` from there, rolling (returns minus that rate: the ego times its arrival
+        so that a foe passes first); None where no crossing of these keeps clear (the ego stops at the waiting point).
+
+        :param cruise: the ego's top speed while it crosses (m/s)
+        """
+        half, length = self.base.vehicle.LENGTH / 2, self.base.vehicle.LENGTH
+        front, wait = arc + half, self.wait_front()
+        # Crossings: accelerate from now (rate -a), or brake at rate d to the waiting point, then accelerate
+        rates, starts, times, speeds = [-np.inf], [front], [0.0], [speed]
+        reach = wait - front
+        if reach > 0.05 and speed > TIMING_SPEED:
+            for d in np.linspace(0.0, min(speed**2 / (2.0 * reach), self.comfort_deceleration), self.timing_steps):
+                arrival = np.sqrt(max(speed**2 - 2.0 * d * reach, 0.0))
+                time = reach / speed if d == 0.0 else (speed - arrival) / d
+                if time <= self.timing_horizon:  # later, foes not seen yet may come
+                    rates.append(d)
+                    starts.append(wait)
+                    times.append(time)
+                    speeds.append(arrival)
+        starts, times, speeds = np.array(starts), np.array(times), np.array(speeds)
+        clear = np.ones(len(rates), dtype=bool)
+        accel, margin = self.crossing_acceleration, self.yield_margin
+        for enter, leave, first, last, merge in self.conflicts(arc, speed, others):
+            if arc - half > leave:
+                continue  # the ego has left the zone
+            own_first = times + travel_time(enter - starts, speeds, accel, cruise)
+            own_last = times + travel_time(leave - starts + length, speeds, accel, cruise)
+            if merge:
+                clear &= (last + margin < own_first) | (first > own_last + MERGE_HEADWAY)
+            else:
+                clear &= (own_first >= last + margin) | (first >= own_last + margin)
+            if not clear.any():
+                return None
+        best = int(np.argmax(clear))
+        return np.inf if best == 0 else -float(rates[best])
+
+    @staticmethod
+    def _is_waiting(foe_path: RoutePath, foe_arc: float, foe_speed: float) -> bool:
+        """Whether a foe that is not committed waits at its stop line (:data:`WAITING_SPEED`, :data:`WAITING_DISTANCE`)."""
+        to_line = foe_path.box_entry - STOP_LINE_GAP - (foe_arc + Vehicle.LENGTH / 2)
+        return foe_speed < WAITING_SPEED and to_line <= WAITING_DISTANCE
 
     def _is_held(
         self, foe: int, foe_path: RoutePath, foe_arc: float, others: list, candidates: list[list[tuple[RoutePath, float]]]
@@ -268,8 +377,51 @@ class RuleBasedExpert(ScriptedDriver):
                     return True
         return False
 
+    def _drop_clearing(
+        self,
+        gaps: np.ndarray,
+        arc: float,
+        speed: float,
+        cruise: float,
+        circle_arcs: np.ndarray,
+        circle_offsets: np.ndarray,
+        circle_tangents: np.ndarray,
+        velocities: np.ndarray,
+    ) -> np.ndarray:
+        """
+        The gaps with the vehicles that cross the ego's path ahead and will have left it :data:`CLEARING_MARGIN`
+        before the ego could get there set to inf (a driver does not brake for a car crossing in front that will be
+        gone), while the ego could still brake comfortably to a stop before them should they stop there.
+
+        :param circle_arcs: arc lengths of the vehicles' circles on the ego's path, shape (3 n,)
+        :param circle_offsets: their signed offsets (positive to the left), shape (3 n,)
+        :param circle_tangents: the path's tangents there, shape (3 n, 2)
+        :param velocities: the vehicles' velocities, shape (n, 2)
+        """
+        hit = np.flatnonzero(np.isfinite(gaps))
+        if not len(hit):
+            return gaps
+        n = len(gaps)
+        offsets = circle_offsets.reshape(n, 3)[hit]
+        tangents = circle_tangents.reshape(n, 3, 2)[hit]
+        ahead = circle_arcs.reshape(n, 3)[hit] > arc
+        lateral = tangents[..., 0] * velocities[hit, None, 1] - tangents[..., 1] * velocities[hit, None, 0]
+        moving = np.abs(lateral) > CLEARING_SPEED
+        target = np.sign(lateral) * PATH_HALF_WIDTH
+        with np.errstate(divide="ignore", invalid="ignore"):
+            leave = np.where(moving, np.maximum((target - offsets) / lateral, 0.0), np.inf)
+        clear_at = np.where(ahead, leave, 0.0).max(axis=1)
+        reach = travel_time(gaps[hit], speed, self.comfort_acceleration, cruise)
+        # should it stop on the path after all, the ego brakes comfortably before it, or it cannot stop before leaving
+        rest = np.where(ahead & moving, np.abs(target - offsets), 0.0).max(axis=1)
+        speeds = np.where(moving, np.abs(lateral), np.inf).min(axis=1)
+        room = (gaps[hit] > speed**2 / (2.0 * self.comfort_deceleration) + 1.0) | (speeds**2 / (2 * HARD_BRAKING) > rest)
+        gaps = gaps.copy()
+        gaps[hit[(clear_at + CLEARING_MARGIN < reach) & room]] = np.inf
+        return gaps
+
     def command(self) -> tuple[float, float]:
-        """IDM acceleration towards the nearest obstacle or, while yielding, the stop line; pure-pursuit steering."""
+        """IDM acceleration towards the nearest obstacle or, while yielding, the waiting point; pure-pursuit steering."""
         ego, path = self.base.vehicle, self.path
         if self.base.time == 0:
             self.yielding = False  # a new episode
@@ -277,8 +429,8 @@ class RuleBasedExpert(ScriptedDriver):
         cruise = self.speed if self.speed is not None else float(self.base.config["reference_speed"])
         arc = self.ego_arc()
         others = self._others()
-        to_line = path.box_entry - 0.5 - (arc + ego.LENGTH / 2)
-        committed = is_committed(path, arc, speed) and not (self.yielding and to_line > -0.5)
+        to_wait = self.wait_front() - (arc + ego.LENGTH / 2)
+        past = to_wait <= 0.0 and not (self.yielding and to_wait > -0.5)  # committed: past the waiting point
         gap, leader_speed = np.inf, 0.0
         if others:
             centres = np.array([v.position for v in others])
@@ -287,9 +439,9 @@ class RuleBasedExpert(ScriptedDriver):
             circles = centres[:, None, :] + CIRCLE_OFFSETS[None, :, None] * directions[:, None, :]
             # Before the box, vehicles crossing it are anticipated at constant velocity; once committed, only what is
             # physically in the way counts (braking inside the box for a predicted crossing would stop the ego there)
-            in_box = np.all(np.abs(centres) <= BOX_HALF_SIZE, axis=1) & (not committed)
+            in_box = np.all(np.abs(centres) <= BOX_HALF_SIZE, axis=1) & (not past)
             future = predicted_circles(circles[in_box], velocities[in_box])
-            arcs, offsets, _ = path.project(np.concatenate([circles.reshape(-1, 2), future.reshape(-1, 2)]))
+            arcs, offsets, tangents = path.project(np.concatenate([circles.reshape(-1, 2), future.reshape(-1, 2)]))
             laterals = np.abs(offsets)
             n = len(others)
             gaps, speeds = path_obstacles(
@@ -302,14 +454,27 @@ class RuleBasedExpert(ScriptedDriver):
                 arcs[3 * n :].reshape(future.shape[:-1]),
                 laterals[3 * n :].reshape(future.shape[:-1]),
             )
+            cruise_now = max(cruise, self.crossing_speed) if arc - ego.LENGTH / 2 < path.box_exit else cruise
+            gaps = self._drop_clearing(
+                gaps, arc, speed, cruise_now, arcs[: 3 * n], offsets[: 3 * n], tangents[: 3 * n], velocities
+            )
             k = int(np.argmin(gaps))
             gap, leader_speed = float(gaps[k]), float(speeds[k])
         crossing = arc - ego.LENGTH / 2 < path.box_exit
         if crossing:
             cruise = max(cruise, self.crossing_speed)  # cross the box briskly, then settle to the cruise speed
-        self.yielding = not committed and self.must_yield(arc, speed, others, cruise)
-        if self.yielding and max(to_line, 0.0) + self.jam_distance < gap:
-            gap, leader_speed = max(to_line, 0.0) + self.jam_distance, 0.0  # stop at the line, not a jam distance before
+        timing = np.inf
+        if not past:
+            planned = self.plan(arc, speed, others, cruise)
+            can_stop = self.yielding or speed**2 / (2 * STOP_BRAKING) <= to_wait
+            if planned is not None:
+                timing = planned
+            elif can_stop:
+                timing = -np.inf  # no crossing keeps clear: stop at the waiting point
+        # (no crossing keeps clear and it cannot stop before the waiting point any more: it goes, committed)
+        self.yielding = timing == -np.inf
+        if self.yielding and max(to_wait, 0.0) + self.jam_distance < gap:
+            gap, leader_speed = max(to_wait, 0.0) + self.jam_distance, 0.0  # stop at the waiting point
         acceleration = idm_acceleration(
             speed,
             cruise,
@@ -320,6 +485,12 @@ class RuleBasedExpert(ScriptedDriver):
             self.jam_distance,
             self.time_headway,
         )
+        if np.isfinite(timing):
+            acceleration = min(acceleration, timing)  # brake to the waiting point and arrive there as planned
+        elif crossing and not self.yielding:
+            # full acceleration up to the crossing speed (the IDM's free term fades long before it), its braking kept
+            free = min(self.comfort_acceleration, self.crossing_gain * (cruise - speed))
+            acceleration += free - self.comfort_acceleration * (1.0 - (speed / cruise) ** 4)
         return acceleration, self.steering()
 
 

@@ -226,6 +226,43 @@ def zone_conflict(
     return bool(own_in < foe_out + margin and foe_in < own_out + margin)
 
 
+def foe_occupancy(
+    junction: JunctionMap,
+    path: RoutePath,
+    foe_path: RoutePath,
+    foe_arc: float,
+    foe_speed: float,
+    arrival_acceleration: float = FAST_ACCELERATION,
+) -> tuple[float, float, float, float, bool] | None:
+    """
+    When a foe occupies its conflict zone with ``path``, for a driver that plans its own crossing of ``path``
+    (``drivers.RuleBasedExpert``): the foe's arrival as in :func:`zone_conflict` (:data:`FAST_ACCELERATION` up to
+    :data:`FOE_CRUISE_SPEED`), its departure at :data:`SLOW_ACCELERATION` up to :data:`FOE_CRUISE_SPEED` when slower
+    and at its own speed when faster (its latest plausible departure: an IDM vehicle keeps its target speed; the
+    traffic's own estimate lets it speed up to the limit).
+
+    :return: ``(enter, leave, first, last, merge)``: the zone's arcs on ``path`` (for a merge both the box exit, where
+        the one behind follows :data:`MERGE_HEADWAY` later), the foe's first and last times there (s), whether the
+        routes merge; None where they do not conflict, the foe has left the zone or arrives after :data:`FOE_HORIZON`
+    """
+    zone = junction.zone(path.route, foe_path.route)
+    if zone is None:
+        return None
+    half = Vehicle.LENGTH / 2
+    top = max(foe_speed, FOE_CRUISE_SPEED)
+    if path.route[-1] == foe_path.route[-1]:
+        enter = leave = foe_path.box_exit
+        merge, (start, end) = True, (path.box_exit, path.box_exit)
+    else:
+        (enter, leave), merge, (start, end) = junction.zone(foe_path.route, path.route), False, zone
+    if foe_arc - half > leave:
+        return None
+    first = float(travel_time(enter - foe_arc - half, foe_speed, arrival_acceleration, FOE_CRUISE_SPEED))
+    if first > FOE_HORIZON:
+        return None
+    return start, end, first, float(travel_time(leave - foe_arc + half, foe_speed, SLOW_ACCELERATION, top)), merge
+
+
 class JunctionTraffic:
     """
     Leaders and right-of-way decisions of the surrounding vehicles, recomputed once per simulation frame.
