@@ -33,9 +33,9 @@ from sb3_usdc.envs.traffic import (
 )
 from sb3_usdc.geometry import to_normalized, travel_time
 
-ROUTE_MATCH_DISTANCE = 1.5
+ROUTE_MATCH_DISTANCE = 0.75
 """A vehicle inside the box drives a route whose centre line is within this distance of its centre (m)..."""
-ROUTE_MATCH_HEADING = np.radians(30.0)
+ROUTE_MATCH_HEADING = np.radians(15.0)
 """... and whose heading is within this angle of its own (rad)."""
 HELD_SPEED = 1.0
 """A foe slower than this at its stop line that must give way to a third vehicle is expected to stay (m/s)."""
@@ -213,15 +213,16 @@ class RuleBasedExpert(ScriptedDriver):
         comfort_deceleration: float = 3.0,
         perception_distance: float = 80.0,
         yield_margin: float = 0.25,
-        crossing_acceleration: float = 2.8,
+        crossing_acceleration: float = 2.95,
         crossing_speed: float = 10.0,
         wait_clearance: float | None = 0.5,
         timing_steps: int = 6,
         timing_horizon: float = 3.0,
         foe_acceleration: float = 4.0,
+        foe_top_speed: float = 6.0,
         route_match_distance: float = ROUTE_MATCH_DISTANCE,
         route_match_heading: float = ROUTE_MATCH_HEADING,
-        crossing_gain: float = 2.0,
+        crossing_gain: float = 4.0,
     ) -> None:
         super().__init__(env)
         self.speed = speed
@@ -233,7 +234,7 @@ class RuleBasedExpert(ScriptedDriver):
         self.crossing_speed = crossing_speed
         self.wait_clearance = wait_clearance
         self.timing_steps, self.timing_horizon = timing_steps, timing_horizon
-        self.foe_acceleration = foe_acceleration
+        self.foe_acceleration, self.foe_top_speed = foe_acceleration, foe_top_speed
         self.route_match_distance, self.route_match_heading = route_match_distance, route_match_heading
         self.crossing_gain = crossing_gain
         self.yielding = False
@@ -297,11 +298,16 @@ class RuleBasedExpert(ScriptedDriver):
         path, junction = self.path, self.base.junction
         in_box = arc + self.base.vehicle.LENGTH / 2 >= path.box_entry
         candidates = self.possible_routes(others)
+        queued = self._queued(others, candidates) if in_box else [False] * len(others)
         found = []
         for k, vehicle in enumerate(others):
+            if queued[k]:
+                continue  # behind a car that waits at its stop line for the ego in the box: it cannot pass it
             foe_speed = max(float(vehicle.speed), 0.0)
             for foe_path, foe_arc in candidates[k]:
-                occupancy = foe_occupancy(junction, path, foe_path, foe_arc, foe_speed, self.foe_acceleration)
+                occupancy = foe_occupancy(
+                    junction, path, foe_path, foe_arc, foe_speed, self.foe_acceleration, self.foe_top_speed
+                )
                 if occupancy is None:
                     continue
                 committed = is_committed(foe_path, foe_arc, foe_speed)
@@ -353,6 +359,21 @@ class RuleBasedExpert(ScriptedDriver):
                 return None
         best = int(np.argmax(clear))
         return np.inf if best == 0 else -float(rates[best])
+
+    def _queued(self, others: list, candidates: list[list[tuple[RoutePath, float]]]) -> list[bool]:
+        """Per vehicle, whether it is on an incoming lane behind a vehicle that waits at its stop line (``_is_waiting``)."""
+        incoming = self.base.junction.incoming
+        heads: dict = {}  # incoming lane -> arc of the waiting vehicle nearest to the box
+        for vehicle, routes in zip(others, candidates, strict=True):
+            if vehicle.lane_index in incoming and routes:
+                foe_path, foe_arc = routes[0]
+                foe_speed = max(float(vehicle.speed), 0.0)
+                if not is_committed(foe_path, foe_arc, foe_speed) and self._is_waiting(foe_path, foe_arc, foe_speed):
+                    heads[vehicle.lane_index] = max(heads.get(vehicle.lane_index, -np.inf), foe_arc)
+        return [
+            bool(routes) and vehicle.lane_index in heads and routes[0][1] < heads[vehicle.lane_index] - 0.1
+            for vehicle, routes in zip(others, candidates, strict=True)
+        ]
 
     @staticmethod
     def _is_waiting(foe_path: RoutePath, foe_arc: float, foe_speed: float) -> bool:
