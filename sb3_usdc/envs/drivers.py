@@ -37,6 +37,8 @@ ROUTE_MATCH_DISTANCE = 0.75
 """A vehicle inside the box drives a route whose centre line is within this distance of its centre (m)..."""
 ROUTE_MATCH_HEADING = np.radians(15.0)
 """... and whose heading is within this angle of its own (rad)."""
+YAW_RATE_TOLERANCE = 0.15
+"""... and, when its yaw rate is known, whose curvature times its speed is within this of that yaw rate (rad/s)."""
 HELD_SPEED = 1.0
 """A foe slower than this at its stop line that must give way to a third vehicle is expected to stay (m/s)."""
 CLEARING_MARGIN = 0.5
@@ -239,6 +241,8 @@ class RuleBasedExpert(ScriptedDriver):
         self.crossing_gain = crossing_gain
         self.yielding = False
         self._wait_fronts: dict = {}
+        self._headings: dict[int, tuple[float, float]] = {}
+        self._yaw_rates: dict[int, float] = {}
 
     def _others(self) -> list:
         ego = self.base.vehicle
@@ -282,10 +286,33 @@ class RuleBasedExpert(ScriptedDriver):
                     if distances[row, k] < self.route_match_distance and path.box_entry <= arcs[row, k] <= path.box_exit:
                         tangent = path.tangent_at(arcs[row, k : k + 1])[0]
                         heading = np.arctan2(tangent[1], tangent[0])
-                        if abs(utils.wrap_to_pi(heading - vehicle.heading)) < self.route_match_heading:
+                        if abs(utils.wrap_to_pi(heading - vehicle.heading)) < self.route_match_heading and self._turns_with(
+                            vehicle, path, arcs[row, k]
+                        ):
                             keys.append(key)
             candidates.append([(junction.paths[key], float(arcs[junction.index[key], k])) for key in dict.fromkeys(keys)])
         return candidates
+
+    def _track(self, others: list) -> None:
+        """Yaw rates of the other vehicles from their headings one control step ago (a tracker's estimate)."""
+        now = float(self.base.time)
+        previous = {} if now == 0 else self._headings
+        self._yaw_rates = {}
+        for vehicle in others:
+            seen = previous.get(id(vehicle))
+            if seen is not None and 0.0 < now - seen[0] <= 0.5:
+                self._yaw_rates[id(vehicle)] = float(utils.wrap_to_pi(vehicle.heading - seen[1])) / (now - seen[0])
+        self._headings = {id(vehicle): (now, float(vehicle.heading)) for vehicle in others}
+
+    def _turns_with(self, vehicle, path: RoutePath, arc: float) -> bool:
+        """Whether a vehicle's yaw rate (when tracked) is that of driving ``path`` at ``arc``: speed times curvature."""
+        yaw_rate = self._yaw_rates.get(id(vehicle))
+        if yaw_rate is None:
+            return True
+        tangents = path.tangent_at(np.array([arc - 1.0, arc + 1.0]))
+        angles = np.arctan2(tangents[:, 1], tangents[:, 0])
+        curvature = utils.wrap_to_pi(angles[1] - angles[0]) / 2.0
+        return abs(yaw_rate - max(float(vehicle.speed), 0.0) * curvature) < YAW_RATE_TOLERANCE
 
     def conflicts(self, arc: float, speed: float, others: list) -> list[tuple[float, float, float, float, bool]]:
         """
@@ -450,6 +477,7 @@ class RuleBasedExpert(ScriptedDriver):
         cruise = self.speed if self.speed is not None else float(self.base.config["reference_speed"])
         arc = self.ego_arc()
         others = self._others()
+        self._track(others)
         to_wait = self.wait_front() - (arc + ego.LENGTH / 2)
         past = to_wait <= 0.0 and not (self.yielding and to_wait > -0.5)  # committed: past the waiting point
         gap, leader_speed = np.inf, 0.0
