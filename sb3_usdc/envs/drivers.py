@@ -12,15 +12,14 @@ from __future__ import annotations
 
 import gymnasium as gym
 import numpy as np
-from highway_env import utils
 from highway_env.vehicle.kinematics import Vehicle
 
 from sb3_usdc.envs.junction import RoutePath
+from sb3_usdc.envs.perception import YawTracker, clears_path, route_candidates
 from sb3_usdc.envs.road import BOX_HALF_SIZE
 from sb3_usdc.envs.traffic import (
     CIRCLE_OFFSETS,
     MERGE_HEADWAY,
-    PATH_HALF_WIDTH,
     STOP_BRAKING,
     STOP_LINE_GAP,
     foe_occupancy,
@@ -33,22 +32,11 @@ from sb3_usdc.envs.traffic import (
 )
 from sb3_usdc.geometry import to_normalized, travel_time
 
-ROUTE_MATCH_DISTANCE = 0.75
-"""A vehicle inside the box drives a route whose centre line is within this distance of its centre (m)..."""
-ROUTE_MATCH_HEADING = np.radians(15.0)
-"""... and whose heading is within this angle of its own (rad)."""
-YAW_RATE_TOLERANCE = 0.15
-"""... and, when its yaw rate is known, whose curvature times its speed is within this of that yaw rate (rad/s)."""
 HELD_SPEED = 1.0
 """A foe slower than this at its stop line that must give way to a third vehicle is expected to stay (m/s)."""
-CLEARING_MARGIN = 0.5
-"""A vehicle crossing the ego's path ahead is no obstacle when it will have left the path this long before the ego can
-reach it (s) ..."""
-CLEARING_SPEED = 1.0
-"""... and crosses faster than this (m/s)."""
-HARD_BRAKING = 8.0
-"""The hardest braking of any car (m/s^2): a crossing car that could not stop before leaving the ego's path even so
-leaves it."""
+CROSSING_GAIN = 4.0
+"""While crossing, the ego tracks ``crossing_speed`` at full acceleration, or this gain times the speed error when
+that is less (1/s)."""
 TIMING_SPEED = 1.0
 """The ego times its arrival at the waiting point only when faster than this (m/s)."""
 WAITING_SPEED = 2.5
@@ -220,11 +208,6 @@ class RuleBasedExpert(ScriptedDriver):
         wait_clearance: float | None = 0.5,
         timing_steps: int = 6,
         timing_horizon: float = 3.0,
-        foe_acceleration: float = 4.0,
-        foe_top_speed: float = 6.0,
-        route_match_distance: float = ROUTE_MATCH_DISTANCE,
-        route_match_heading: float = ROUTE_MATCH_HEADING,
-        crossing_gain: float = 4.0,
     ) -> None:
         super().__init__(env)
         self.speed = speed
@@ -236,13 +219,9 @@ class RuleBasedExpert(ScriptedDriver):
         self.crossing_speed = crossing_speed
         self.wait_clearance = wait_clearance
         self.timing_steps, self.timing_horizon = timing_steps, timing_horizon
-        self.foe_acceleration, self.foe_top_speed = foe_acceleration, foe_top_speed
-        self.route_match_distance, self.route_match_heading = route_match_distance, route_match_heading
-        self.crossing_gain = crossing_gain
         self.yielding = False
         self._wait_fronts: dict = {}
-        self._headings: dict[int, tuple[float, float]] = {}
-        self._yaw_rates: dict[int, float] = {}
+        self.tracker = YawTracker()
 
     def _others(self) -> list:
         ego = self.base.vehicle
@@ -269,50 +248,12 @@ class RuleBasedExpert(ScriptedDriver):
 
     def possible_routes(self, others: list) -> list[list[tuple[RoutePath, float]]]:
         """
-        The routes each vehicle may be driving, as its lane and (inside the box) its position and heading tell, with
-        its arc length along each (one projection of all positions on all routes).
+        The routes each vehicle may be driving, as its lane and (inside the box) its position, heading and tracked yaw
+        rate tell (``perception.route_candidates``), with its arc length along each.
 
         :return: per vehicle, its candidate routes and the arc length of its centre on them
         """
-        junction = self.base.junction
-        positions = np.array([v.position for v in others]).reshape(-1, 2)
-        arcs, distances = junction.project_all(positions)
-        candidates = []
-        for k, vehicle in enumerate(others):
-            keys = list(junction.possible_routes(vehicle.lane_index))
-            if np.all(np.abs(vehicle.position) <= BOX_HALF_SIZE):
-                for row, key in enumerate(junction.keys):
-                    path = junction.paths[key]
-                    if distances[row, k] < self.route_match_distance and path.box_entry <= arcs[row, k] <= path.box_exit:
-                        tangent = path.tangent_at(arcs[row, k : k + 1])[0]
-                        heading = np.arctan2(tangent[1], tangent[0])
-                        if abs(utils.wrap_to_pi(heading - vehicle.heading)) < self.route_match_heading and self._turns_with(
-                            vehicle, path, arcs[row, k]
-                        ):
-                            keys.append(key)
-            candidates.append([(junction.paths[key], float(arcs[junction.index[key], k])) for key in dict.fromkeys(keys)])
-        return candidates
-
-    def _track(self, others: list) -> None:
-        """Yaw rates of the other vehicles from their headings one control step ago (a tracker's estimate)."""
-        now = float(self.base.time)
-        previous = {} if now == 0 else self._headings
-        self._yaw_rates = {}
-        for vehicle in others:
-            seen = previous.get(id(vehicle))
-            if seen is not None and 0.0 < now - seen[0] <= 0.5:
-                self._yaw_rates[id(vehicle)] = float(utils.wrap_to_pi(vehicle.heading - seen[1])) / (now - seen[0])
-        self._headings = {id(vehicle): (now, float(vehicle.heading)) for vehicle in others}
-
-    def _turns_with(self, vehicle, path: RoutePath, arc: float) -> bool:
-        """Whether a vehicle's yaw rate (when tracked) is that of driving ``path`` at ``arc``: speed times curvature."""
-        yaw_rate = self._yaw_rates.get(id(vehicle))
-        if yaw_rate is None:
-            return True
-        tangents = path.tangent_at(np.array([arc - 1.0, arc + 1.0]))
-        angles = np.arctan2(tangents[:, 1], tangents[:, 0])
-        curvature = utils.wrap_to_pi(angles[1] - angles[0]) / 2.0
-        return abs(yaw_rate - max(float(vehicle.speed), 0.0) * curvature) < YAW_RATE_TOLERANCE
+        return route_candidates(self.base.junction, others, self.tracker.rates)
 
     def conflicts(self, arc: float, speed: float, others: list) -> list[tuple[float, float, float, float, bool]]:
         """
@@ -332,9 +273,7 @@ class RuleBasedExpert(ScriptedDriver):
                 continue  # behind a car that waits at its stop line for the ego in the box: it cannot pass it
             foe_speed = max(float(vehicle.speed), 0.0)
             for foe_path, foe_arc in candidates[k]:
-                occupancy = foe_occupancy(
-                    junction, path, foe_path, foe_arc, foe_speed, self.foe_acceleration, self.foe_top_speed
-                )
+                occupancy = foe_occupancy(junction, path, foe_path, foe_arc, foe_speed)
                 if occupancy is None:
                     continue
                 committed = is_committed(foe_path, foe_arc, foe_speed)
@@ -425,49 +364,6 @@ class RuleBasedExpert(ScriptedDriver):
                     return True
         return False
 
-    def _drop_clearing(
-        self,
-        gaps: np.ndarray,
-        arc: float,
-        speed: float,
-        cruise: float,
-        circle_arcs: np.ndarray,
-        circle_offsets: np.ndarray,
-        circle_tangents: np.ndarray,
-        velocities: np.ndarray,
-    ) -> np.ndarray:
-        """
-        The gaps with the vehicles that cross the ego's path ahead and will have left it :data:`CLEARING_MARGIN`
-        before the ego could get there set to inf (a driver does not brake for a car crossing in front that will be
-        gone), while the ego could still brake comfortably to a stop before them should they stop there.
-
-        :param circle_arcs: arc lengths of the vehicles' circles on the ego's path, shape (3 n,)
-        :param circle_offsets: their signed offsets (positive to the left), shape (3 n,)
-        :param circle_tangents: the path's tangents there, shape (3 n, 2)
-        :param velocities: the vehicles' velocities, shape (n, 2)
-        """
-        hit = np.flatnonzero(np.isfinite(gaps))
-        if not len(hit):
-            return gaps
-        n = len(gaps)
-        offsets = circle_offsets.reshape(n, 3)[hit]
-        tangents = circle_tangents.reshape(n, 3, 2)[hit]
-        ahead = circle_arcs.reshape(n, 3)[hit] > arc
-        lateral = tangents[..., 0] * velocities[hit, None, 1] - tangents[..., 1] * velocities[hit, None, 0]
-        moving = np.abs(lateral) > CLEARING_SPEED
-        target = np.sign(lateral) * PATH_HALF_WIDTH
-        with np.errstate(divide="ignore", invalid="ignore"):
-            leave = np.where(moving, np.maximum((target - offsets) / lateral, 0.0), np.inf)
-        clear_at = np.where(ahead, leave, 0.0).max(axis=1)
-        reach = travel_time(gaps[hit], speed, self.comfort_acceleration, cruise)
-        # should it stop on the path after all, the ego brakes comfortably before it, or it cannot stop before leaving
-        rest = np.where(ahead & moving, np.abs(target - offsets), 0.0).max(axis=1)
-        speeds = np.where(moving, np.abs(lateral), np.inf).min(axis=1)
-        room = (gaps[hit] > speed**2 / (2.0 * self.comfort_deceleration) + 1.0) | (speeds**2 / (2 * HARD_BRAKING) > rest)
-        gaps = gaps.copy()
-        gaps[hit[(clear_at + CLEARING_MARGIN < reach) & room]] = np.inf
-        return gaps
-
     def command(self) -> tuple[float, float]:
         """IDM acceleration towards the nearest obstacle or, while yielding, the waiting point; pure-pursuit steering."""
         ego, path = self.base.vehicle, self.path
@@ -477,7 +373,7 @@ class RuleBasedExpert(ScriptedDriver):
         cruise = self.speed if self.speed is not None else float(self.base.config["reference_speed"])
         arc = self.ego_arc()
         others = self._others()
-        self._track(others)
+        self.tracker.update(float(self.base.time), others)
         to_wait = self.wait_front() - (arc + ego.LENGTH / 2)
         past = to_wait <= 0.0 and not (self.yielding and to_wait > -0.5)  # committed: past the waiting point
         gap, leader_speed = np.inf, 0.0
@@ -504,9 +400,19 @@ class RuleBasedExpert(ScriptedDriver):
                 laterals[3 * n :].reshape(future.shape[:-1]),
             )
             cruise_now = max(cruise, self.crossing_speed) if arc - ego.LENGTH / 2 < path.box_exit else cruise
-            gaps = self._drop_clearing(
-                gaps, arc, speed, cruise_now, arcs[: 3 * n], offsets[: 3 * n], tangents[: 3 * n], velocities
+            clearing = clears_path(
+                gaps,
+                arc,
+                speed,
+                self.comfort_acceleration,
+                cruise_now,
+                self.comfort_deceleration,
+                arcs[: 3 * n],
+                offsets[: 3 * n],
+                tangents[: 3 * n],
+                velocities,
             )
+            gaps = np.where(clearing, np.inf, gaps)  # a car crossing in front that will be gone: no braking for it
             k = int(np.argmin(gaps))
             gap, leader_speed = float(gaps[k]), float(speeds[k])
         crossing = arc - ego.LENGTH / 2 < path.box_exit
@@ -538,7 +444,7 @@ class RuleBasedExpert(ScriptedDriver):
             acceleration = min(acceleration, timing)  # brake to the waiting point and arrive there as planned
         elif crossing and not self.yielding:
             # full acceleration up to the crossing speed (the IDM's free term fades long before it), its braking kept
-            free = min(self.comfort_acceleration, self.crossing_gain * (cruise - speed))
+            free = min(self.comfort_acceleration, CROSSING_GAIN * (cruise - speed))
             acceleration += free - self.comfort_acceleration * (1.0 - (speed / cruise) ** 4)
         return acceleration, self.steering()
 

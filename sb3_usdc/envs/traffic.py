@@ -232,8 +232,6 @@ def foe_occupancy(
     foe_path: RoutePath,
     foe_arc: float,
     foe_speed: float,
-    arrival_acceleration: float = FAST_ACCELERATION,
-    arrival_speed: float = FOE_CRUISE_SPEED,
 ) -> tuple[float, float, float, float, bool] | None:
     """
     When a foe occupies its conflict zone with ``path``, for a driver that plans its own crossing of ``path``
@@ -258,7 +256,7 @@ def foe_occupancy(
         (enter, leave), merge, (start, end) = junction.zone(foe_path.route, path.route), False, zone
     if foe_arc - half > leave:
         return None
-    first = float(travel_time(enter - foe_arc - half, foe_speed, arrival_acceleration, arrival_speed))
+    first = float(travel_time(enter - foe_arc - half, foe_speed, FAST_ACCELERATION, FOE_CRUISE_SPEED))
     if first > FOE_HORIZON:
         return None
     return start, end, first, float(travel_time(leave - foe_arc + half, foe_speed, SLOW_ACCELERATION, top)), merge
