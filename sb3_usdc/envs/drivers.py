@@ -4,8 +4,9 @@ demonstrations) and a plain lane follower (the environment's yardstick drivers).
 Both are bound to an environment and expose SB3's ``predict(obs, state=None, episode_start=None,
 deterministic=True)``, so they run wherever a model does (``python -m sb3_usdc.evaluate --policy expert``). They read
 what a real car's perception and map give: their own state and route, the road geometry and priorities, and the
-other vehicles' positions, velocities, headings and the lanes they are on (which tell the manoeuvres they may make).
-They never read another vehicle's route or internal IDM state.
+other vehicles' positions, velocities, headings, the lanes they are on (which tell the manoeuvres they may make) and,
+tracked from one control step to the next, their yaw rates (``perception.py``). They never read another vehicle's route
+or internal IDM state.
 """
 
 from __future__ import annotations
@@ -156,41 +157,55 @@ class LaneFollower(ScriptedDriver):
 
 class RuleBasedExpert(ScriptedDriver):
     """
-    Rule-based expert: pure pursuit along the route, the IDM towards whatever is in its way, and gap acceptance at
-    a waiting point just before the first conflict zone of its route.
+    Rule-based expert: pure pursuit along the route, the IDM towards whatever is in its way, and gap acceptance at a
+    waiting point just before the first conflict zone of its route.
 
     * **In the way**: every vehicle with a circle on the ego's path ahead, and vehicles inside the box at their
-      constant-velocity positions up to 1.5 s ahead (``traffic.path_obstacles``).
-    * **Creeping to the conflict point**: it does not wait at its stop line but pulls into the box up to
-      ``wait_clearance`` before the first conflict zone of its route (:meth:`wait_front`; left turn 2.5 m past the
-      line, with 1.7 m between its body and a foe on the nearest route), so that its own crossing is shorter.
-    * **Gap acceptance**: until it is committed (past the waiting point, or unable to stop before it at 5 m/s^2) it
-      stops at the waiting point while any vehicle with the right of way could occupy a conflict zone with the ego's
-      route within ``yield_margin`` of the ego's own crossing (``traffic.zone_conflict``; the ego at
-      ``crossing_acceleration`` up to ``crossing_speed``, a foe's departure at no more than its own speed, or
-      6 m/s when slower: an IDM car keeps its speed, it does not speed up to the limit to leave the zone). A vehicle's
-      possible routes come from the lane it is on (an incoming lane allows its turns; inside the box, the routes whose
-      centre line and heading match); the right of way from road priorities (``traffic.has_right_of_way``), and
-      anyone already committed has it. Two kinds of foes with the right of way are expected to stay: one waiting at
-      its stop line that must give way to a third vehicle, and, once the ego is inside the box, one waiting at its
-      stop line (slower than :data:`WAITING_SPEED`, within :data:`WAITING_DISTANCE` of it): nobody pulls out in
-      front of a car that is crossing (the traffic's rule, ``traffic.UNEXPECTED_SPEED``).
-    * **Committed**: it keeps going at full acceleration up to ``crossing_speed`` until its rear has left the box; it
-      only brakes for a vehicle physically in its way.
+      constant-velocity positions up to 1.5 s ahead (``traffic.path_obstacles``), except a car that crosses the path
+      and will have left it before the ego gets there (``perception.clears_path``: nobody brakes for a car crossing in
+      front that will be gone; braking for it inside the box delayed the crossing into the next stream).
+    * **Creeping to the conflict point**: it waits with its front ``wait_clearance`` before the first conflict zone of
+      its route (:meth:`wait_front`; left turn 2.5 m past the stop line, 1.7 m between its body and a car on the
+      nearest route), inside the box: its own crossing is shorter, and cars waiting at their stop line give way to a
+      car in the box.
+    * **Gap choice** (:meth:`plan`): until it is past the waiting point it looks for the earliest crossing that keeps
+      ``yield_margin`` clear of the occupancy of every conflict zone by every foe with the right of way
+      (``traffic.foe_occupancy``: a foe arrives as early as the traffic assumes and leaves at no more than its own
+      speed, or 6 m/s when slower; an IDM car keeps its speed, it does not speed up to the limit to leave the zone).
+      Crossings: full throttle from now, or, while it is still rolling towards the waiting point, braking to it at a
+      constant rate so that it arrives there within ``timing_horizon`` and crosses from there without stopping (it
+      times its arrival so that a stream passes first). None keeps clear: it stops at the waiting point and waits;
+      unable to stop before it any more, it goes.
+    * **Who has the right of way and may come**: a vehicle's possible routes come from its lane (an incoming lane
+      allows its turns) and, inside the box, from its position, heading and tracked yaw rate
+      (``perception.route_candidates``); the right of way from road priorities (``traffic.has_right_of_way``), and
+      anyone committed has it. Expected to stay are a foe waiting at its stop line that must give way to a third
+      vehicle (road rules), and, once the ego is inside the box, a foe waiting at its stop line (slower than
+      :data:`WAITING_SPEED`, within :data:`WAITING_DISTANCE` of it) and anyone queued behind it on its lane: nobody
+      pulls out in front of a car that is crossing (the traffic's rule, ``traffic.UNEXPECTED_SPEED``).
+    * **Committed** (past the waiting point): full throttle up to ``crossing_speed`` until its rear has left the
+      box, then the cruise speed; it only brakes for a vehicle physically in its way.
+
+    It reads nothing a car's perception would not give: positions, velocities, headings, lanes and (from one step to
+    the next) yaw rates of the vehicles within ``perception_distance``; never their routes, target speeds or decisions.
 
     :param env: the intersection environment (wrappers such as the safety filter are fine)
     :param speed: cruise speed (m/s); None takes the environment's ``reference_speed``
     :param jam_distance: IDM standstill gap (m)
     :param time_headway: IDM time headway (s)
-    :param comfort_acceleration: IDM acceleration ``a`` (m/s^2), also the acceleration of its crossing
+    :param comfort_acceleration: IDM acceleration ``a`` (m/s^2), also its full throttle while crossing
     :param comfort_deceleration: IDM comfortable deceleration ``b`` (m/s^2)
     :param perception_distance: vehicles beyond this distance are ignored (m)
     :param yield_margin: time margin between the ego's and a foe's occupancy of a conflict zone (s)
-    :param crossing_acceleration: acceleration the gap acceptance assumes for the ego's own crossing (m/s^2; a little
-        below ``comfort_acceleration``, whose speed tracking fades near ``crossing_speed``)
+    :param crossing_acceleration: acceleration the gap choice assumes for the ego's own crossing (m/s^2; a little
+        below ``comfort_acceleration``, whose speed tracking fades near ``crossing_speed``: :data:`CROSSING_GAIN`)
     :param crossing_speed: cruise speed until the ego's rear has left the box (m/s)
     :param wait_clearance: the ego waits with its front this far before the first conflict zone of its route (m);
-        None: at its stop line (the rule before issue 17)
+        None: at its stop line
+    :param timing_steps: number of braking rates (from none to stopping exactly at the waiting point) among which a
+        rolling ego chooses its arrival
+    :param timing_horizon: a timed arrival at the waiting point is at most this far ahead (s; later, foes not seen
+        yet may come)
     """
 
     def __init__(
@@ -365,7 +380,10 @@ class RuleBasedExpert(ScriptedDriver):
         return False
 
     def command(self) -> tuple[float, float]:
-        """IDM acceleration towards the nearest obstacle or, while yielding, the waiting point; pure-pursuit steering."""
+        """
+        IDM acceleration towards the nearest obstacle or, while yielding, the waiting point; while timing its arrival
+        the planned braking; while crossing full throttle; pure-pursuit steering.
+        """
         ego, path = self.base.vehicle, self.path
         if self.base.time == 0:
             self.yielding = False  # a new episode
@@ -374,6 +392,9 @@ class RuleBasedExpert(ScriptedDriver):
         arc = self.ego_arc()
         others = self._others()
         self.tracker.update(float(self.base.time), others)
+        crossing = arc - ego.LENGTH / 2 < path.box_exit
+        if crossing:
+            cruise = max(cruise, self.crossing_speed)  # cross the box briskly, then settle to the cruise speed
         to_wait = self.wait_front() - (arc + ego.LENGTH / 2)
         past = to_wait <= 0.0 and not (self.yielding and to_wait > -0.5)  # committed: past the waiting point
         gap, leader_speed = np.inf, 0.0
@@ -399,13 +420,12 @@ class RuleBasedExpert(ScriptedDriver):
                 arcs[3 * n :].reshape(future.shape[:-1]),
                 laterals[3 * n :].reshape(future.shape[:-1]),
             )
-            cruise_now = max(cruise, self.crossing_speed) if arc - ego.LENGTH / 2 < path.box_exit else cruise
             clearing = clears_path(
                 gaps,
                 arc,
                 speed,
                 self.comfort_acceleration,
-                cruise_now,
+                cruise,
                 self.comfort_deceleration,
                 arcs[: 3 * n],
                 offsets[: 3 * n],
@@ -415,9 +435,6 @@ class RuleBasedExpert(ScriptedDriver):
             gaps = np.where(clearing, np.inf, gaps)  # a car crossing in front that will be gone: no braking for it
             k = int(np.argmin(gaps))
             gap, leader_speed = float(gaps[k]), float(speeds[k])
-        crossing = arc - ego.LENGTH / 2 < path.box_exit
-        if crossing:
-            cruise = max(cruise, self.crossing_speed)  # cross the box briskly, then settle to the cruise speed
         timing = np.inf
         if not past:
             planned = self.plan(arc, speed, others, cruise)
