@@ -21,9 +21,9 @@ MODEL = Path(__file__).resolve().parents[1] / "sb3_usdc" / "data" / "usdc_inters
 
 # (driver, task, filter mode) -> digest; regenerate with `python tests/test_golden_behaviour.py`
 EPISODE_DIGESTS = {
-    ("expert", "left", "off"): "1d7a3c6c0367ea89",
-    ("expert", "straight", "off"): "6c67c7f265ca242d",
-    ("expert", "right", "off"): "8d1cbe2d0d412a71",
+    ("expert", "left", "off"): "96e8f20949f0aeed",
+    ("expert", "straight", "off"): "7d37b6d8ef0cbe14",
+    ("expert", "right", "off"): "d4fcabc695a624f4",
     ("model", "left", "off"): "c273484bac7c4a7e",
     ("model", "straight", "off"): "dbaa9dfc55313854",
     ("model", "right", "off"): "74275cd984c06192",

@@ -8,8 +8,9 @@ from highway_env.vehicle.objects import Obstacle
 from sb3_usdc.envs import ENV_ID, register_envs
 from sb3_usdc.envs.drivers import LaneFollower, RuleBasedExpert
 from sb3_usdc.envs.junction import JunctionMap
+from sb3_usdc.envs.perception import YawTracker, clears_path, curvature, route_candidates
 from sb3_usdc.envs.road import make_network, route_for
-from sb3_usdc.envs.traffic import JunctionIDMVehicle, idm_acceleration, zone_conflict
+from sb3_usdc.envs.traffic import JunctionIDMVehicle, foe_occupancy, idm_acceleration, zone_conflict
 
 
 def make_env(**config) -> gym.Env:
@@ -152,6 +153,167 @@ def test_expert_in_traffic_and_predict_interface():
     assert expert.predict(obs[None])[0].shape == (1, 2)
     outcomes = [run(env, expert, seed) for seed in range(6)]
     assert sum(info["arrived"] for info in outcomes) >= 5 and not any(info["crashed"] for info in outcomes)
+
+
+def place(base, route: list, front_from_line: float, speed: float) -> JunctionIDMVehicle:
+    """A surrounding vehicle on ``route`` with its front ``front_from_line`` past its stop line (m), at ``speed``."""
+    path = base.junction.paths[tuple(route)]
+    lane, longitudinal = route[0], path.box_entry + front_from_line - JunctionIDMVehicle.LENGTH / 2
+    if longitudinal > path.box_entry:
+        lane, longitudinal = route[1], longitudinal - path.box_entry
+    vehicle = JunctionIDMVehicle.make_on_lane(base.road, lane, longitudinal=longitudinal, speed=speed)
+    vehicle.route, vehicle.route_key = list(route), tuple(route)
+    base.road.vehicles.insert(0, vehicle)
+    return vehicle
+
+
+def put_ego(base, front_from_line: float, speed: float) -> None:
+    """The ego on its route with its front ``front_from_line`` past its stop line (m), at ``speed``."""
+    ego = base.vehicle
+    path = base.junction.paths[ego.route_key]
+    centre = np.array([path.box_entry + front_from_line - ego.LENGTH / 2])
+    tangent = path.tangent_at(centre)[0]
+    ego.position, ego.heading, ego.speed = path.point_at(centre)[0], float(np.arctan2(tangent[1], tangent[0])), speed
+    ego.on_state_update()
+
+
+def expert_episode(setup, steps: int = 200) -> tuple[dict, np.ndarray, np.ndarray, float]:
+    """The expert's left turn on an empty road after ``setup(base)``: last info, its fronts past the stop line and
+    speeds per step, and its smallest distance to any other vehicle (m)."""
+    env = make_env(task="left", initial_vehicle_count=0, spawn_probability=0.0, policy_frequency=10)
+    obs, _ = env.reset(seed=0)
+    base = env.unwrapped
+    setup(base)
+    expert = RuleBasedExpert(env)
+    path = base.junction.paths[base.vehicle.route_key]
+    fronts, speeds, closest = [], [], np.inf
+    for _ in range(steps):
+        obs, _, terminated, truncated, info = env.step(expert.predict(obs)[0])
+        ego = base.vehicle
+        fronts.append(path.project(ego.position[None])[0][0] + ego.LENGTH / 2 - path.box_entry)
+        speeds.append(ego.speed)
+        others = [v for v in base.road.vehicles if v is not ego]
+        closest = min([closest] + [float(np.linalg.norm(v.position - ego.position)) for v in others])
+        if terminated or truncated:
+            break
+    return info, np.array(fronts), np.array(speeds), closest
+
+
+def test_expert_waits_inside_the_box_just_before_the_first_conflict_zone():
+    """A stream on the major road: the expert creeps 2.5 m past its stop line (0.5 m before the first conflict zone of
+    the left turn, clear of every route) and waits there, then turns in time (issue 17, item 5). The rule before
+    waited 0.5 m before the line and timed out."""
+
+    def stream(base):
+        for front in (-20.0, -45.0, -70.0, -95.0):  # 2.8 s apart: no gap for a left turn from a standstill
+            place(base, route_for(1, "straight", 0), front, 9.0)
+
+    info, fronts, speeds, closest = expert_episode(stream)
+    stopped = fronts[speeds < 0.1]
+    assert len(stopped) and np.all((stopped > 2.0) & (stopped < 3.0))
+    assert info["arrived"] and not info["crashed"] and closest > 5.0
+
+
+def test_expert_takes_a_gap_at_full_throttle_and_times_its_arrival():
+    """Rolling towards the box at 8 m/s, 25 m before it, with one car on the major road at 9 m/s: 47.5 m before its
+    line the expert turns in front of it without slowing (its full-throttle crossing clears the zone), 22.5 m before
+    it brakes just enough to arrive behind it and crosses without stopping. The rule before slowed to 0.7 and 4.0 m/s
+    and arrived 5.5 s and 1 s later."""
+    for distance, lowest, arrival in ((47.5, 7.5, 8.0), (22.5, 5.0, 9.5)):
+
+        def one_car(base, distance=distance):
+            put_ego(base, -25.0, 8.0)
+            place(base, route_for(1, "straight", 0), -distance, 9.0)
+
+        info, _, speeds, closest = expert_episode(one_car)
+        assert info["arrived"] and not info["crashed"] and closest > 4.0
+        assert speeds.min() > lowest and len(speeds) / 10.0 < arrival
+
+
+def test_expert_expects_a_car_waiting_at_its_line_to_give_way_once_it_is_in_the_box():
+    """The oncoming car (minor road, it has the right of way over a left turn) waits at its stop line: with the ego
+    inside the box it gives way (the traffic: nobody pulls out in front of a car that is crossing), so the expert
+    goes; from its stop line it does not count on that. Closed loop: the car waits until the ego has passed."""
+    env = make_env(task="left", initial_vehicle_count=0, spawn_probability=0.0, policy_frequency=10)
+    obs, _ = env.reset(seed=0)
+    base = env.unwrapped
+    expert = RuleBasedExpert(env)
+    oncoming = place(base, route_for(2, "straight", 0), -0.5, 0.0)
+    put_ego(base, -0.5, 0.0)
+    assert expert.plan(expert.ego_arc(), 0.0, [oncoming], 10.0) is None  # at its stop line: it waits
+    put_ego(base, expert.wait_front() - expert.path.box_entry, 0.0)
+    assert expert.plan(expert.ego_arc(), 0.0, [oncoming], 10.0) == np.inf  # at the waiting point: it goes
+    yielded, closest = False, np.inf
+    for _ in range(80):
+        obs, _, terminated, _, info = env.step(expert.predict(obs)[0])
+        yielded |= base.road.traffic.is_yielding(oncoming)
+        closest = min(closest, float(np.linalg.norm(oncoming.position - base.vehicle.position)))
+        assert not info["crashed"]
+        if terminated:
+            break
+    assert info["arrived"] and yielded and closest > 5.0
+
+
+def test_expert_expects_a_crossing_car_to_keep_its_speed():
+    """A car crossing the box at 6 m/s ahead of the waiting ego: the traffic's own estimate (it speeds up to the
+    limit) has it gone in time for the ego's full-throttle crossing, as the rule before assumed; at its own speed it
+    is not (census seed 20067: the ego then braked for it in the box and was hit by the next stream). The expert
+    waits."""
+    env = make_env(task="left", initial_vehicle_count=0, spawn_probability=0.0, policy_frequency=10)
+    env.reset(seed=0)
+    base = env.unwrapped
+    expert = RuleBasedExpert(env)
+    put_ego(base, expert.wait_front() - expert.path.box_entry, 0.0)
+    route = route_for(1, "straight", 0)
+    crossing = place(base, route, 7.0, 6.0)
+    foe_path = base.junction.paths[tuple(route)]
+    foe_arc = float(foe_path.project(crossing.position[None])[0][0])
+    arc = expert.ego_arc()
+    acceleration, margin = expert.crossing_acceleration, expert.yield_margin
+    assert not zone_conflict(base.junction, expert.path, arc, 0.0, foe_path, foe_arc, 6.0, acceleration, margin, 10.0)
+    _, _, _, last, merge = foe_occupancy(base.junction, expert.path, foe_path, foe_arc, 6.0)
+    leave = base.junction.zone(tuple(route), expert.path.route)[1]
+    assert not merge and last == pytest.approx((leave - foe_arc + crossing.LENGTH / 2) / 6.0)
+    assert expert.plan(arc, 0.0, [crossing], 10.0) is None
+
+
+def test_route_candidates_inside_the_box_follow_the_yaw_rate(junction):
+    """Just inside the box a car on the inner lane of arm 1 may go straight or turn left (same position, same
+    heading); once its yaw rate is tracked, one that turns is not going straight on, one that does not is not turning."""
+    left, straight = tuple(route_for(1, "left", 0)), tuple(route_for(1, "straight", 0))
+    path = junction.paths[left]
+    arc = path.box_entry + 1.0
+    tangent = path.tangent_at(np.array([arc]))[0]
+
+    class Car:
+        lane_index, position, speed = left[1], path.point_at(np.array([arc]))[0], 6.0
+        heading = float(np.arctan2(tangent[1], tangent[0]))
+
+    car = Car()
+    routes = lambda rates: {p.route for p, _ in route_candidates(junction, [car], rates)[0]}  # noqa: E731
+    assert {left, straight} <= routes(None)
+    assert straight not in routes({id(car): car.speed * curvature(path, arc)})  # turning like the left turn
+    assert routes({id(car): 0.0}) >= {left, straight}  # its own box lane stays a candidate (the lane it is on)
+    tracker = YawTracker()
+    assert tracker.update(0.0, [car]) == {}
+    car.heading += 0.05
+    assert tracker.update(0.1, [car]) == {id(car): pytest.approx(0.5)}
+
+
+def test_a_car_crossing_in_front_that_will_be_gone_is_no_obstacle():
+    """clears_path: a car crossing the ego's path 8 m ahead at 9.5 m/s leaves it long before the ego gets there; one
+    crossing at 0.5 m/s, or one driving along the path, stays an obstacle (perception.py)."""
+    tangent = np.array([1.0, 0.0])  # the ego's path along x, the ego's centre at arc 0
+    gaps = np.array([8.0, 8.0, 8.0, np.inf])
+    centres = np.array([10.0, 10.0, 10.0, 30.0])
+    arcs = np.repeat(centres, 3) + np.tile([-1.67, 0.0, 1.67], 4) * np.repeat([0.0, 0.0, 1.0, 1.0], 3)
+    offsets = np.repeat([0.0, 0.0, 0.0, 5.0], 3) + np.tile([-1.67, 0.0, 1.67], 4) * np.repeat([1.0, 1.0, 0.0, 0.0], 3)
+    velocities = np.array([[0.0, 9.5], [0.0, 0.5], [8.0, 0.0], [0.0, 9.5]])
+    clears = clears_path(gaps, 0.0, 5.0, 3.0, 10.0, 3.0, arcs, offsets, np.tile(tangent, (12, 1)), velocities)
+    assert clears.tolist() == [True, False, False, False]
+    # it will be gone, but only just before the ego arrives: it stays an obstacle
+    fast = clears_path(gaps[:1], 0.0, 10.0, 3.0, 10.0, 3.0, arcs[:3], offsets[:3], np.tile(tangent, (3, 1)), velocities[:1])
+    assert not fast[0]
 
 
 def test_lane_follower_stops_and_stays():
