@@ -198,13 +198,20 @@ class StopAnywhere(LaneFollower):
 
 
 def census(
-    driver: str, model_path: str | None, algo: str, filter_mode: str, episodes: int, seed: int, tasks: tuple[str, ...]
+    driver: str,
+    model_path: str | None,
+    algo: str,
+    filter_mode: str,
+    episodes: int,
+    seed: int,
+    tasks: tuple[str, ...],
+    policy_frequency: int = 10,
 ) -> dict:
     """The ``census`` experiment (module docstring): outcomes and every collision by cause, per task."""
     model = load_model(model_path, algo) if driver == "model" else None
     results = {}
     for task in tasks:
-        env = make_test_env(task, filter_mode, model)
+        env = make_test_env(task, filter_mode, model, {"policy_frequency": policy_frequency})
         if driver == "model":
             policy = model
         elif driver == "stop-anywhere":
@@ -329,7 +336,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--episodes", type=int, default=200, help="episodes per task")
     parser.add_argument("--seed", type=int, default=20_000, help="episode i is reset with seed + i")
-    parser.add_argument("--policy-frequency", type=int, default=10, help="stops: policy frequency (census: 10 Hz)")
+    parser.add_argument("--policy-frequency", type=int, default=10, help="policy frequency (Hz)")
     parser.add_argument("--spacing", type=float, default=2.0, help="stops: distance between stop points (m)")
     parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
     parser.add_argument(
@@ -353,7 +360,9 @@ def main(argv: list[str] | None = None) -> None:
     if args.what == "stops":
         results = stops(args.episodes, args.seed, args.policy_frequency, args.spacing, tasks)
     else:
-        results = census(args.driver, args.model, args.algo, args.filter_mode, args.episodes, args.seed, tasks)
+        results = census(
+            args.driver, args.model, args.algo, args.filter_mode, args.episodes, args.seed, tasks, args.policy_frequency
+        )
     results["command"] = "python -m benchmarks.collision_census " + " ".join(sys.argv[1:] if argv is None else argv)
     results["wall_seconds"] = round(time.perf_counter() - start, 1)
     if args.out:
