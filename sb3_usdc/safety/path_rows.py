@@ -218,6 +218,7 @@ class PathRows:
             predicted = scene.obstacle_centers[None] + taus[:, None, None] * scene.obstacle_velocities[None]
             owners = np.arange(len(scene.obstacle_centers))
         arcs, laterals, tangents = path.project(predicted)  # (T, M): one column per predicted trajectory
+        reach = scene.ego_radius + scene.obstacle_radii[owners]  # R_j
         return PathProjection(
             ego_arc=float(ego_arc),
             front=float(ego_arc + scene.ego_circle_offsets.max()),
@@ -226,9 +227,9 @@ class PathRows:
             predicted=predicted,
             owners=owners,
             arcs=arcs,
-            near=np.abs(laterals - ego_offset) < (scene.ego_radius + scene.obstacle_radii[owners]),
+            near=np.abs(laterals - ego_offset) < reach,
             tangents=tangents,
-            reach=scene.ego_radius + scene.obstacle_radii[owners],
+            reach=reach,
         )
 
     def barriers(self, scene: Scene, projection: PathProjection | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -244,7 +245,7 @@ class PathRows:
         if p is None:
             return empty
         v = scene.ego_state[2]
-        ego_arc, front, back, taus = p.ego_arc, p.front, p.back, p.taus
+        ego_arc, front, back = p.ego_arc, p.front, p.back
         arcs, tangents, reach, owners = p.arcs, p.tangents, p.reach, p.owners
         occupied = p.near & (arcs > front)
         used = occupied.any(axis=0)
@@ -253,11 +254,7 @@ class PathRows:
         columns = np.flatnonzero(used)
         occupied, arcs, reach, owners = occupied[:, used], arcs[:, used], reach[used], owners[used]
         now = occupied[0]
-        s_in = np.where(occupied, arcs, np.inf).min(axis=0)
-        s_out = np.where(occupied, arcs, -np.inf).max(axis=0)
-        entry = np.argmax(occupied, axis=0)
-        tau_in = taus[entry]
-        tau_out = np.where(occupied[-1], np.inf, taus[len(taus) - 1 - np.argmax(occupied[::-1], axis=0)])
+        s_in, s_out, entry, tau_in, tau_out = p.window(occupied, arcs)
         velocities = scene.obstacle_velocities[owners]
         speeds_now = np.linalg.norm(velocities, axis=1)
         tau_in_early = tau_in
@@ -297,8 +294,7 @@ class PathRows:
         speeds = np.where(crossing, 0.0, along)
         # a merger virtually behind the ego's rear axle with the room to follow it (not cutting in): no row
         keep = np.flatnonzero(np.where(crossing, relevant & (to_conflict >= full_stop), now | (virtual > ego_arc)))
-        keep = keep[np.argsort(h[keep], kind="stable")]  # smallest h first
-        order = keep[np.sort(np.unique(owners[keep], return_index=True)[1])][: self.n_rows]  # one row per circle
+        order = smallest_per_circle(keep, h, owners, self.n_rows)
         return h[order], speeds[order], owners[order]
 
     def clearing(self, scene: Scene, projection: PathProjection | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -321,11 +317,7 @@ class PathRows:
             return empty
         columns = np.flatnonzero(used)
         occupied, arcs, reach, owners = occupied[:, used], p.arcs[:, used], p.reach[used], p.owners[used]
-        s_in = np.where(occupied, arcs, np.inf).min(axis=0)
-        s_out = np.where(occupied, arcs, -np.inf).max(axis=0)
-        entry = np.argmax(occupied, axis=0)
-        tau_in = p.taus[entry]
-        tau_out = np.where(occupied[-1], np.inf, p.taus[len(p.taus) - 1 - np.argmax(occupied[::-1], axis=0)])
+        s_in, s_out, entry, tau_in, tau_out = p.window(occupied, arcs)
         entering, along_in = p.entering(columns, entry, scene.obstacle_velocities[owners])
         crossing = along_in <= self.merge_cosine * np.linalg.norm(entering, axis=1)  # mergers are leaders (barriers)
         full_stop = v * v / (2.0 * -scene.action_low[0])
@@ -343,9 +335,7 @@ class PathRows:
         overlapping = (low[:, None] < high[None]) & (low[None] < high[:, None]) & (tau_in[:, None] <= tau_in[None])
         blocked = np.any(overlapping & (conflicts & ~possible)[:, None], axis=0)
         h = v * times + 0.5 * self.crossing_acceleration * times**2 - distance
-        keep = np.flatnonzero(conflicts & possible & ~blocked)
-        keep = keep[np.argsort(h[keep], kind="stable")]  # smallest h first
-        order = keep[np.sort(np.unique(owners[keep], return_index=True)[1])][: self.n_clearing]  # one row per circle
+        order = smallest_per_circle(np.flatnonzero(conflicts & possible & ~blocked), h, owners, self.n_clearing)
         return h[order], times[order], owners[order]
 
     def first_contact(self, scene: Scene, projection: PathProjection | None, accelerations: np.ndarray) -> np.ndarray:
@@ -370,11 +360,25 @@ class PathRows:
         hold = np.where(a < 0.0, v / np.maximum(-a, 1e-9), np.where(a > 0.0, (top - v) / np.maximum(a, 1e-9), np.inf))
         t = np.minimum(taus, hold)
         travelled = v * t + 0.5 * a * t**2 + np.where(a > 0.0, top, 0.0) * np.maximum(taus - hold, 0.0)  # (k, T)
-        rear, front = (p.back - p.ego_arc) + p.ego_arc + travelled, (p.front - p.ego_arc) + p.ego_arc + travelled
+        rear, front = p.back + travelled, p.front + travelled
         arcs, reach = p.arcs[None], p.reach[None, None]
         contact = p.near[None] & (arcs > rear[..., None] - reach) & (arcs < front[..., None] + reach)  # (k, T, M)
         hit = contact.any(axis=2)
         return np.where(hit.any(axis=1), p.taus[np.argmax(hit, axis=1)], np.inf)
+
+
+def smallest_per_circle(keep: np.ndarray, h: np.ndarray, owners: np.ndarray, n: int) -> np.ndarray:
+    """
+    The rows among ``keep`` (indices) to build: one per obstacle circle (its smallest ``h``), the ``n`` smallest ``h``,
+    smallest first.
+
+    :param keep: indices of the candidate rows
+    :param h: ``h`` of every row
+    :param owners: obstacle circle of every row
+    :param n: most rows
+    """
+    keep = keep[np.argsort(h[keep], kind="stable")]  # smallest h first
+    return keep[np.sort(np.unique(owners[keep], return_index=True)[1])][:n]
 
 
 @dataclass(frozen=True)
@@ -405,6 +409,20 @@ class PathProjection:
     near: np.ndarray
     tangents: np.ndarray
     reach: np.ndarray
+
+    def window(self, occupied: np.ndarray, arcs: np.ndarray) -> tuple[np.ndarray, ...]:
+        """
+        Where and when trajectories occupy the path: ``occupied`` (T, m) and their ``arcs`` (T, m), each column
+        occupied at some time.
+
+        :return: ``s_in``, ``s_out`` (the nearest and farthest occupied arc), the time index of the first occupied
+            sample, ``tau_in`` and ``tau_out`` (``inf`` where still occupied at the horizon), each shape (m,)
+        """
+        s_in = np.where(occupied, arcs, np.inf).min(axis=0)
+        s_out = np.where(occupied, arcs, -np.inf).max(axis=0)
+        entry = np.argmax(occupied, axis=0)
+        last = self.taus[len(self.taus) - 1 - np.argmax(occupied[::-1], axis=0)]
+        return s_in, s_out, entry, self.taus[entry], np.where(occupied[-1], np.inf, last)
 
     def entering(self, columns: np.ndarray, entry: np.ndarray, velocities: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """
