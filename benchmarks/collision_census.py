@@ -49,6 +49,10 @@ SETTLE = 0.5
 """A collision counts as a hit once the ego has stood still this long (s)."""
 FULL_THROTTLE_SPEED = 14.0
 """Speed of the ``full-throttle`` driver (m/s): its speed tracking saturates at the full acceleration below it."""
+HOLD_WINDOW = 5.0
+"""A frozen episode is classified by its last this many seconds (s)."""
+HOLD_MARGIN = 0.05
+"""The filter holds the ego on a step where it executed its own action with a normalised acceleration this much below u_RL's."""
 
 
 def stop_arcs(path, length: float, spacing: float, start: float | None = None) -> np.ndarray:
@@ -168,6 +172,23 @@ def row_vehicles(env) -> set[int]:
     return {id(near[i // 3]) for i in circles}
 
 
+def frozen_cause(arc_from_stop_line: float, length: float, steps: list[tuple[str, float, float]]) -> str:
+    """
+    Cause of a frozen episode (the time ran out): who kept the ego from arriving, and where it was.
+
+    :param arc_from_stop_line: the ego's centre along its route at the end, from the stop line (m)
+    :param length: the ego's length (m)
+    :param steps: ``(executed label, u_RL's normalised acceleration, the executed one)`` of the last
+        :data:`HOLD_WINDOW` s (label ``"rl"`` without the filter)
+    :return: ``"filter holds"`` where on at least half of the steps the filter executed its own action with an
+        acceleration :data:`HOLD_MARGIN` or more below ``u_RL``'s, ``"model waits"`` otherwise; then ``| before the box``
+        (the front not past the stop line) or ``| in the box``
+    """
+    held = sum(1 for label, rl, executed in steps if label.startswith("cbf") and executed < rl - HOLD_MARGIN)
+    who = "filter holds" if steps and 2 * held >= len(steps) else "model waits"
+    return f"{who} | {'before the box' if arc_from_stop_line + length / 2 <= 0 else 'in the box'}"
+
+
 def collision_cause(base, info: dict) -> tuple[str, object]:
     """Cause of the collision that ended an episode (module docstring) and the colliding vehicle."""
     ego = base.vehicle
@@ -224,14 +245,15 @@ def census(
             policy = DRIVERS[driver](env)
         base = env.unwrapped
         filtered = filter_mode != "off"
-        counts, causes, collisions, frozen = Counter(), Counter(), [], []
+        counts, causes, collisions, frozen, frozen_causes, frozen_records = Counter(), Counter(), [], [], Counter(), []
         start = time.perf_counter()
         window = base.config["policy_frequency"]  # steps in the last second
+        hold_window = int(round(HOLD_WINDOW * base.config["policy_frequency"]))
         for episode in range(episodes):
             if isinstance(policy, StopAnywhere):
                 policy.stop_at = None
             obs, info = env.reset(seed=seed + episode)
-            done, last = False, []
+            done, last, actions = False, [], []
             while not done:
                 action, _ = policy.predict(obs, deterministic=True)
                 rows = row_vehicles(env) if filtered else set()
@@ -241,10 +263,29 @@ def census(
                     safety = info["safety"]
                     last.append((safety["stage"], safety["executed"], rows))
                     last = last[-window:]
+                    actions.append((safety["executed"], float(safety["rl_action"][0]), float(safety["executed_action"][0])))
+                else:
+                    throttle = float(np.clip(np.asarray(action, dtype=float).ravel()[0], -1.0, 1.0))
+                    actions.append(("rl", throttle, throttle))
+                actions = actions[-hold_window:]
             outcome = "success" if info["arrived"] else ("collision" if info["crashed"] else "frozen")
             counts[outcome] += 1
+            path = base.junction.paths[base.vehicle.route_key]
+            arc = float(path.project(base.vehicle.position[None])[0][0] - path.box_entry)
             if outcome == "frozen":
                 frozen.append(seed + episode)
+                cause = frozen_cause(arc, base.vehicle.LENGTH, actions)
+                frozen_causes[cause] += 1
+                frozen_records.append(
+                    {
+                        "seed": seed + episode,
+                        "cause": cause,
+                        "ego_speed": round(float(base.vehicle.speed), 2),
+                        "ego_arc_from_stop_line": round(arc, 1),
+                        "rl_acceleration": round(float(np.mean([rl for _, rl, _ in actions])), 2),
+                        "executed_acceleration": round(float(np.mean([executed for _, _, executed in actions])), 2),
+                    }
+                )
             if outcome != "collision":
                 continue
             cause, other = collision_cause(base, info)
@@ -255,13 +296,7 @@ def census(
                 "time": round(float(base.time), 1),
                 "ego_speed": round(float(base.vehicle.speed), 2),
                 "other_speed": round(float(other.speed), 2) if other is not None else None,
-                "ego_arc_from_stop_line": round(
-                    float(
-                        base.junction.paths[base.vehicle.route_key].project(base.vehicle.position[None])[0][0]
-                        - base.junction.paths[base.vehicle.route_key].box_entry
-                    ),
-                    1,
-                ),
+                "ego_arc_from_stop_line": round(arc, 1),
             }
             if filtered:
                 stages = [stage for stage, _, _ in last]
@@ -283,9 +318,11 @@ def census(
             "causes": dict(causes),
             "collisions": collisions,
             "frozen_seeds": frozen,
+            "frozen_causes": dict(frozen_causes),
+            "frozen": frozen_records,
             "seconds": round(time.perf_counter() - start, 1),
         }
-        summary = {k: v for k, v in results[task].items() if k not in ("collisions", "frozen_seeds")}
+        summary = {k: v for k, v in results[task].items() if k not in ("collisions", "frozen_seeds", "frozen")}
         print(task, json.dumps(summary), flush=True)
         env.close()
     return results

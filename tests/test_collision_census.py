@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from benchmarks.collision_census import census_table, stage_severity, stop_arcs
+from benchmarks.collision_census import census_table, frozen_cause, stage_severity, stop_arcs
 from sb3_usdc.safety.ladder import STAGES
 
 
@@ -22,6 +22,16 @@ def test_stage_severity_ranks_repeated_linearisations_as_their_stage():
     assert [stage_severity(stage) for stage in STAGES] == list(range(len(STAGES)))
     assert stage_severity("hard@2") == stage_severity("hard") < stage_severity("soft")
     assert stage_severity("unknown") == len(STAGES)
+
+
+def test_frozen_cause_tells_the_filter_holding_from_the_model_waiting_and_where():
+    held = [("cbf", 0.8, -1.0)] * 3 + [("rl", -0.5, -0.5)] * 3  # half the steps: the filter brakes a throttling u_RL
+    assert frozen_cause(-3.0, 5.0, held) == "filter holds | before the box"  # front 0.5 m before the stop line
+    assert frozen_cause(-2.0, 5.0, held) == "filter holds | in the box"
+    assert frozen_cause(4.0, 5.0, held[1:]) == "model waits | in the box"  # 2 of 5 steps held
+    assert frozen_cause(-9.0, 5.0, [("cbf-unsafe", 0.0, -0.02)] * 4) == "model waits | before the box"  # within the margin
+    assert frozen_cause(-9.0, 5.0, [("rl-unsafe", 1.0, 1.0)] * 4) == "model waits | before the box"
+    assert frozen_cause(-9.0, 5.0, []) == "model waits | before the box"
 
 
 def test_census_table_puts_columns_side_by_side(tmp_path):
