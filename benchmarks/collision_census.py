@@ -52,7 +52,7 @@ FULL_THROTTLE_SPEED = 14.0
 HOLD_WINDOW = 5.0
 """A frozen episode is classified by its last this many seconds (s)."""
 HOLD_MARGIN = 0.05
-"""The filter holds the ego on a step where it executed its own action with a normalised acceleration this much below u_RL's."""
+"""The filter holds the ego on a step where its executed action accelerates this much less than u_RL (normalised)."""
 
 
 def stop_arcs(path, length: float, spacing: float, start: float | None = None) -> np.ndarray:
@@ -248,7 +248,7 @@ def census(
         counts, causes, collisions, frozen, frozen_causes, frozen_records = Counter(), Counter(), [], [], Counter(), []
         start = time.perf_counter()
         window = base.config["policy_frequency"]  # steps in the last second
-        hold_window = int(round(HOLD_WINDOW * base.config["policy_frequency"]))
+        hold_window = round(HOLD_WINDOW * base.config["policy_frequency"])
         for episode in range(episodes):
             if isinstance(policy, StopAnywhere):
                 policy.stop_at = None
