@@ -49,10 +49,12 @@ SETTLE = 0.5
 """A collision counts as a hit once the ego has stood still this long (s)."""
 FULL_THROTTLE_SPEED = 14.0
 """Speed of the ``full-throttle`` driver (m/s): its speed tracking saturates at the full acceleration below it."""
-HOLD_WINDOW = 5.0
-"""A frozen episode is classified by its last this many seconds (s)."""
 HOLD_MARGIN = 0.05
 """The filter holds the ego on a step where its executed action accelerates this much less than u_RL (normalised)."""
+SLOW_SPEED = 1.0
+"""A frozen episode's waiting: the steps below this speed or held by the filter (m/s)."""
+LATE_SPEED = 2.0
+"""A frozen episode is ``late`` where the ego still drove at least this fast when the time ran out (m/s)."""
 
 
 def stop_arcs(path, length: float, spacing: float, start: float | None = None) -> np.ndarray:
@@ -172,21 +174,27 @@ def row_vehicles(env) -> set[int]:
     return {id(near[i // 3]) for i in circles}
 
 
-def frozen_cause(arc_from_stop_line: float, length: float, steps: list[tuple[str, float, float]]) -> str:
+def frozen_cause(arc_from_stop_line: float, length: float, steps: list[tuple[str, float, float, float]]) -> str:
     """
-    Cause of a frozen episode (the time ran out): who kept the ego from arriving, and where it was.
+    Cause of a frozen episode (the time ran out): who kept the ego waiting, and where it was at the end.
 
     :param arc_from_stop_line: the ego's centre along its route at the end, from the stop line (m)
     :param length: the ego's length (m)
-    :param steps: ``(executed label, u_RL's normalised acceleration, the executed one)`` of the last
-        :data:`HOLD_WINDOW` s (label ``"rl"`` without the filter)
-    :return: ``"filter holds"`` where on at least half of the steps the filter executed its own action with an
-        acceleration :data:`HOLD_MARGIN` or more below ``u_RL``'s, ``"model waits"`` otherwise; then ``| before the box``
-        (the front not past the stop line) or ``| in the box``
+    :param steps: ``(executed label, u_RL's normalised acceleration, the executed one, the ego's speed before the
+        step)`` of every step of the episode (label ``"rl"`` without the filter)
+    :return: ``"filter holds"`` where the filter held the ego (executed its own action with an acceleration
+        :data:`HOLD_MARGIN` or more below ``u_RL``'s) on at least half of the waiting steps (below :data:`SLOW_SPEED`
+        or held), ``"model waits"`` otherwise; then ``| before the box`` (the front not past the stop line at the end),
+        ``| in the box``, or ``| late`` (still driving at :data:`LATE_SPEED` or faster at the end)
     """
-    held = sum(1 for label, rl, executed in steps if label.startswith("cbf") and executed < rl - HOLD_MARGIN)
-    who = "filter holds" if steps and 2 * held >= len(steps) else "model waits"
-    return f"{who} | {'before the box' if arc_from_stop_line + length / 2 <= 0 else 'in the box'}"
+    held = [label.startswith("cbf") and executed < rl - HOLD_MARGIN for label, rl, executed, _ in steps]
+    waiting = [h or speed < SLOW_SPEED for h, (_, _, _, speed) in zip(held, steps, strict=True)]
+    who = "filter holds" if any(waiting) and 2 * sum(held) >= sum(waiting) else "model waits"
+    if steps and steps[-1][3] >= LATE_SPEED:
+        where = "late"
+    else:
+        where = "before the box" if arc_from_stop_line + length / 2 <= 0 else "in the box"
+    return f"{who} | {where}"
 
 
 def collision_cause(base, info: dict) -> tuple[str, object]:
@@ -248,7 +256,6 @@ def census(
         counts, causes, collisions, frozen, frozen_causes, frozen_records = Counter(), Counter(), [], [], Counter(), []
         start = time.perf_counter()
         window = base.config["policy_frequency"]  # steps in the last second
-        hold_window = round(HOLD_WINDOW * base.config["policy_frequency"])
         for episode in range(episodes):
             if isinstance(policy, StopAnywhere):
                 policy.stop_at = None
@@ -257,17 +264,18 @@ def census(
             while not done:
                 action, _ = policy.predict(obs, deterministic=True)
                 rows = row_vehicles(env) if filtered else set()
+                speed = float(base.vehicle.speed)
                 obs, _, terminated, truncated, info = env.step(action)
                 done = terminated or truncated
                 if filtered:
                     safety = info["safety"]
                     last.append((safety["stage"], safety["executed"], rows))
                     last = last[-window:]
-                    actions.append((safety["executed"], float(safety["rl_action"][0]), float(safety["executed_action"][0])))
+                    rl, executed = float(safety["rl_action"][0]), float(safety["executed_action"][0])
+                    actions.append((safety["executed"], rl, executed, speed))
                 else:
                     throttle = float(np.clip(np.asarray(action, dtype=float).ravel()[0], -1.0, 1.0))
-                    actions.append(("rl", throttle, throttle))
-                actions = actions[-hold_window:]
+                    actions.append(("rl", throttle, throttle, speed))
             outcome = "success" if info["arrived"] else ("collision" if info["crashed"] else "frozen")
             counts[outcome] += 1
             path = base.junction.paths[base.vehicle.route_key]
@@ -282,8 +290,10 @@ def census(
                         "cause": cause,
                         "ego_speed": round(float(base.vehicle.speed), 2),
                         "ego_arc_from_stop_line": round(arc, 1),
-                        "rl_acceleration": round(float(np.mean([rl for _, rl, _ in actions])), 2),
-                        "executed_acceleration": round(float(np.mean([executed for _, _, executed in actions])), 2),
+                        "held_s": round(
+                            sum(lab.startswith("cbf") and ex < rl - HOLD_MARGIN for lab, rl, ex, _ in actions) / window, 1
+                        ),
+                        "slow_s": round(sum(speed < SLOW_SPEED for *_, speed in actions) / window, 1),
                     }
                 )
             if outcome != "collision":

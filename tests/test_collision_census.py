@@ -25,12 +25,14 @@ def test_stage_severity_ranks_repeated_linearisations_as_their_stage():
 
 
 def test_frozen_cause_tells_the_filter_holding_from_the_model_waiting_and_where():
-    held = [("cbf", 0.8, -1.0)] * 3 + [("rl", -0.5, -0.5)] * 3  # half the steps: the filter brakes a throttling u_RL
+    held = [("cbf", 0.8, -1.0, 0.0)] * 3 + [("rl", -0.5, -0.5, 0.0)] * 3  # half the waiting: the filter brakes u_RL
     assert frozen_cause(-3.0, 5.0, held) == "filter holds | before the box"  # front 0.5 m before the stop line
     assert frozen_cause(-2.0, 5.0, held) == "filter holds | in the box"
-    assert frozen_cause(4.0, 5.0, held[1:]) == "model waits | in the box"  # 2 of 5 steps held
-    assert frozen_cause(-9.0, 5.0, [("cbf-unsafe", 0.0, -0.02)] * 4) == "model waits | before the box"  # within the margin
-    assert frozen_cause(-9.0, 5.0, [("rl-unsafe", 1.0, 1.0)] * 4) == "model waits | before the box"
+    assert frozen_cause(4.0, 5.0, held[1:]) == "model waits | in the box"  # held 2 of 5 waiting steps
+    assert frozen_cause(30.0, 5.0, held + [("rl", 0.5, 0.5, 8.0)] * 20) == "filter holds | late"  # driving steps: no waiting
+    within_margin = [("cbf-unsafe", 0.0, -0.02, 0.0)] * 4
+    assert frozen_cause(-9.0, 5.0, within_margin) == "model waits | before the box"
+    assert frozen_cause(-9.0, 5.0, [("rl-unsafe", 1.0, 1.0, 0.5)] * 4) == "model waits | before the box"
     assert frozen_cause(-9.0, 5.0, []) == "model waits | before the box"
 
 
