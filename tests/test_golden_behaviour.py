@@ -3,8 +3,13 @@ End-to-end behaviour hashes: the same seeds must give the same observations, rew
 training losses after a refactoring (issue 21, "behaviour bit-identical").
 
 Each case runs a short episode (or a short ``learn()``) and hashes every number it produces, rounded to 8 decimals so
-that a last-bit difference of another CPU's vector kernels does not count (CI runs on this machine's kind).
-A deliberate behaviour change regenerates the table: ``python tests/test_golden_behaviour.py`` prints it.
+that a last-bit difference of another CPU's vector kernels does not count in an episode. Every case runs on one torch
+thread (a reduction split over two threads differs in the last bits, and the filter's decisions can amplify that).
+A training run amplifies the last bits of the kernels too: its digests are kept per torch CPU kernel capability
+(``torch.backends.cpu.get_cpu_capability()``, e.g. ``AVX2`` and ``AVX512`` on x86; ``ATEN_CPU_CAPABILITY=avx2``
+selects the AVX2 kernels on an AVX512 machine), and a machine with another capability skips them.
+A deliberate behaviour change regenerates the tables: ``python -m tests.test_golden_behaviour`` prints them (run it
+once more with ``ATEN_CPU_CAPABILITY=avx2`` on an AVX512 machine for the AVX2 training digests).
 """
 
 from __future__ import annotations
@@ -34,7 +39,12 @@ EPISODE_DIGESTS = {
     ("model", "straight", "direct"): "8db852c0038ec3c3",
     ("model", "right", "direct"): "89dcb8beb4e51c7d",
 }
-TRAINING_DIGESTS = {"usdc-attention-filter": "2b6db689bb58dd8a", "dsac-mlp": "28e93efb2fe9777f"}
+# torch CPU kernel capability -> case -> digest
+TRAINING_DIGESTS = {
+    "AVX2": {"usdc-attention-filter": "2b6db689bb58dd8a", "dsac-mlp": "28e93efb2fe9777f"},
+    "AVX512": {"usdc-attention-filter": "463415dc74b15ff0", "dsac-mlp": "28e93efb2fe9777f"},
+}
+TRAINING_CASES = ("usdc-attention-filter", "dsac-mlp")
 
 
 class _Digest:
@@ -68,6 +78,23 @@ def _model():
     return USDC.load(MODEL, device="cpu")
 
 
+def _capability() -> str:
+    import torch as th
+
+    return th.backends.cpu.get_cpu_capability()
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Every case on one torch thread (module docstring), the caller's setting restored afterwards."""
+    import torch as th
+
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)
+
+
 def episode_digest(driver: str, task: str, mode: str, model=None) -> str:
     """Digest of ``STEPS`` steps of one test episode (seed 20,000 + task index) of ``driver`` behind ``mode``."""
     from sb3_usdc.envs.drivers import DRIVERS
@@ -97,7 +124,6 @@ def training_digest(case: str) -> str:
     from sb3_usdc import DSAC, ENV_ID, USDC
     from sb3_usdc.safety import HOCBFSafetyFilter, SafetyFilterCallback
 
-    th.set_num_threads(1)
     digest = _Digest()
 
     class _Recorder(Logger):
@@ -131,15 +157,21 @@ def test_episode_digest(driver, task, mode, model):
     assert episode_digest(driver, task, mode, model) == EPISODE_DIGESTS[(driver, task, mode)]
 
 
-@pytest.mark.parametrize("case", sorted(TRAINING_DIGESTS))
+@pytest.mark.parametrize("case", TRAINING_CASES)
 def test_training_digest(case):
-    assert training_digest(case) == TRAINING_DIGESTS[case]
+    capability = _capability()
+    if capability not in TRAINING_DIGESTS:
+        pytest.skip(f"no training digest for torch CPU capability {capability} (regenerate: module docstring)")
+    assert training_digest(case) == TRAINING_DIGESTS[capability][case]
 
 
 if __name__ == "__main__":
+    import torch as th
+
+    th.set_num_threads(1)
     loaded = _model()
     print("EPISODE_DIGESTS = {")
     for key in EPISODE_DIGESTS:
         print(f"    {key!r}: {episode_digest(*key, model=loaded)!r},")
     print("}")
-    print(f"TRAINING_DIGESTS = { {case: training_digest(case) for case in TRAINING_DIGESTS}!r}")
+    print(f"TRAINING_DIGESTS[{_capability()!r}] = { {case: training_digest(case) for case in TRAINING_CASES}!r}")
