@@ -118,7 +118,6 @@ def episode_digest(driver: str, task: str, mode: str, model=None) -> str:
 def training_digest(case: str) -> str:
     """Digest of the logged losses and the final parameters of a short seeded ``learn()``."""
     import gymnasium as gym
-    import torch as th
     from stable_baselines3.common.logger import Logger
 
     from sb3_usdc import DSAC, ENV_ID, USDC
