@@ -127,3 +127,45 @@ def test_polyak_update_is_sb3s():
     polyak_update([], [], 1.0)  # no batch-norm statistics
     with pytest.raises(ValueError, match="parameters"):
         polyak_update(params, targets[:1], 0.5)
+
+
+def _relus(module: th.nn.Module) -> list[th.nn.ReLU]:
+    return [child for child in module.modules() if isinstance(child, th.nn.ReLU)]
+
+
+def test_inplace_relus_give_the_numbers_of_out_of_place_ones(model):
+    critic, data = model.critic, model.replay_buffer.sample(16)
+    relus = _relus(model.actor.features_extractor) + _relus(critic)  # (the actor's MLP is SB3's: out of place)
+    assert relus and all(relu.inplace for relu in relus)  # extractors, ensemble heads and priors
+    results = []
+    for inplace in (True, False):
+        for relu in relus:
+            relu.inplace = inplace
+        try:
+            actions = data.actions.clone().requires_grad_()
+            quantiles = critic(data.observations, actions)
+            parameters = [*critic.parameters(), actions]
+            results.append([quantiles, *th.autograd.grad(quantiles.square().sum(), parameters)])
+            th.manual_seed(0)  # the same noise for the policy's sample
+            actions_pi, log_prob = model.actor.action_log_prob(data.observations)
+            results[-1] += [actions_pi, *th.autograd.grad((actions_pi.sum() + log_prob.sum()), list(model.actor.parameters()))]
+        finally:
+            for relu in relus:
+                relu.inplace = True
+    assert all(th.equal(a, b) for a, b in zip(*results, strict=True))
+
+
+def test_set_training_mode_skips_only_where_nothing_changes(model, monkeypatch):
+    policy, visits = model.policy, []
+    monkeypatch.setattr(th.nn.Module, "train", lambda self, mode=True: visits.append(mode) or self)
+    policy.set_training_mode(policy.training)
+    assert visits == []
+    monkeypatch.undo()
+    policy.set_training_mode(True)
+    assert policy.training and policy.actor.training and policy.critic.training
+    assert all(module.training for module in policy.critic.modules())
+    policy.critic.eval()  # the critic alone: the policy's call must switch it back
+    policy.set_training_mode(True)
+    assert all(module.training for module in policy.critic.modules())
+    policy.set_training_mode(False)
+    assert not any(module.training for module in [*policy.actor.modules(), *policy.critic.modules()])
