@@ -12,7 +12,10 @@ environment id too), so that both load side by side and every round hits both wi
   median of ``--learn-rounds`` interleaved rounds of ``--learn-steps`` steps; and the ensemble-critic evaluations per
   control step on the action path (filter and ``_store_transition``: ``QuantileEnsembleCritic.predict_quantiles``
   calls) and, where the code can reuse the features of an observation, the features extractor's passes among them
-  (``predict_features``).
+  (``predict_features``);
+* ``levers``: ms per gradient step (as ``grad``, this code only) of the USDC AttentionPolicy with one change each that
+  is *not* bit-identical (other sizes, a shared extractor, SAC's own update with the same attention network): what
+  the targets would take, for deciding; none of them is a default.
 
 Usage::
 
@@ -61,7 +64,7 @@ def submodule(package: ModuleType, name: str) -> ModuleType:
 
 
 def gradient_models(packages: dict[str, ModuleType]) -> dict[str, object]:
-    """The models of the gradient-step targets, their buffers filled with the same random transitions."""
+    """The models of the gradient-step targets."""
     common = dict(batch_size=BATCH, learning_starts=0, buffer_size=20_000, seed=0, device="cpu")
     models: dict[str, object] = {
         "SAC MlpPolicy [256, 256]": SAC("MlpPolicy", gym.make("Pendulum-v1"), policy_kwargs=NET, **common)
@@ -71,15 +74,55 @@ def gradient_models(packages: dict[str, ModuleType]) -> dict[str, object]:
             "MlpPolicy", gym.make("Pendulum-v1"), policy_kwargs=NET, **common
         )
         models[f"{code}: USDC AttentionPolicy"] = package.USDC("AttentionPolicy", LayoutEnv(), **common)
-    for model in models.values():
-        fill(model)
-        model.train(gradient_steps=3, batch_size=BATCH)  # warm-up
     return models
 
 
 def gradient_steps(packages: dict[str, ModuleType], rounds: int, updates: int) -> dict[str, float]:
     """Median ms per gradient step of each model (interleaved rounds)."""
-    models = gradient_models(packages)
+    return timed_steps(gradient_models(packages), rounds, updates)
+
+
+#: ``levers``: row name -> (algorithm, policy_kwargs, algorithm kwargs)
+LEVERS: dict[str, tuple[str, dict, dict]] = {
+    "USDC AttentionPolicy (default)": ("USDC", {}, {}),
+    "USDC, 3 members": ("USDC", {}, dict(n_critics=3)),
+    "USDC, no LayerNorm": ("USDC", dict(critic_layer_norm=False, features_extractor_kwargs=dict(layer_norm=False)), {}),
+    "USDC, no priors": ("USDC", {}, dict(prior_scale=0.0)),
+    "USDC, heads [64, 64]": ("USDC", dict(net_arch=[64, 64]), {}),
+    "USDC, extractor shared by actor and critic": ("USDC", dict(share_features_extractor=True), {}),
+    "USDC, 16 quantiles": ("USDC", {}, dict(n_quantiles=16)),
+    "SAC, the same attention network (compact, heads [128, 128])": ("SAC", {}, {}),
+}
+
+
+def lever_steps(rounds: int, updates: int) -> dict[str, float]:
+    """Median ms per gradient step of each ``LEVERS`` row and of SAC MlpPolicy [256, 256] (interleaved rounds)."""
+    from sb3_usdc.common.attention import IntersectionAttentionExtractor
+    from sb3_usdc.common.policies import AttentionQuantileEnsemblePolicy
+
+    common = dict(batch_size=BATCH, learning_starts=0, buffer_size=20_000, seed=0, device="cpu")
+    models: dict[str, object] = {
+        "SAC MlpPolicy [256, 256]": SAC("MlpPolicy", gym.make("Pendulum-v1"), policy_kwargs=NET, **common)
+    }
+    compact = AttentionQuantileEnsemblePolicy.compact_kwargs
+    for name, (algorithm, policy_kwargs, kwargs) in LEVERS.items():
+        if algorithm == "SAC":
+            policy_kwargs = dict(
+                net_arch=compact["net_arch"],
+                features_extractor_class=IntersectionAttentionExtractor,
+                features_extractor_kwargs=compact["features_extractor_kwargs"],
+            )
+            models[name] = SAC("MlpPolicy", LayoutEnv(), policy_kwargs=policy_kwargs, **common)
+        else:
+            models[name] = sb3_usdc.USDC("AttentionPolicy", LayoutEnv(), policy_kwargs=policy_kwargs, **kwargs, **common)
+    return timed_steps(models, rounds, updates)
+
+
+def timed_steps(models: dict[str, object], rounds: int, updates: int) -> dict[str, float]:
+    """Median ms per gradient step of each model, in interleaved rounds of ``updates`` steps (after a warm-up)."""
+    for model in models.values():
+        fill(model)
+        model.train(gradient_steps=3, batch_size=BATCH)  # warm-up
     times: dict[str, list[float]] = {name: [] for name in models}
     for _ in range(rounds):
         for name, model in models.items():
@@ -154,7 +197,7 @@ def learn_rates(packages: dict[str, ModuleType], rounds: int, warmup: int, steps
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--before", type=Path, help="a checkout whose sb3_usdc package is timed beside this one")
-    parser.add_argument("--parts", nargs="+", choices=["grad", "learn"], default=["grad", "learn"])
+    parser.add_argument("--parts", nargs="+", choices=["grad", "learn", "levers"], default=["grad", "learn"])
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--updates", type=int, default=20, help="gradient steps per round")
     parser.add_argument("--warmup", type=int, default=300, help="random steps before learn() updates (not timed)")
@@ -167,6 +210,11 @@ def main() -> None:
     print(f"torch {th.__version__}; load average {os.getloadavg()[0]:.2f} at the start")
     if "grad" in args.parts:
         ms = gradient_steps(packages, args.rounds, args.updates)
+        sac = ms["SAC MlpPolicy [256, 256]"]
+        for name, value in ms.items():
+            print(f"| {name} | {value:.1f} ms | {value / sac:.2f}x SAC |")
+    if "levers" in args.parts:
+        ms = lever_steps(args.rounds, args.updates)
         sac = ms["SAC MlpPolicy [256, 256]"]
         for name, value in ms.items():
             print(f"| {name} | {value:.1f} ms | {value / sac:.2f}x SAC |")
