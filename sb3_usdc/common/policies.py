@@ -286,19 +286,6 @@ class QuantileEnsemblePolicy(SACPolicy):
         """
         return {"prior_net_arch": list(cls.new_model_prior_net_arch), **policy_kwargs}
 
-    def set_training_mode(self, mode: bool) -> None:
-        """
-        SAC's ``set_training_mode``, skipped where the policy, its actor and its critic are in ``mode`` already: SB3 calls
-        it up to three times per ``learn()`` step (``predict``, ``collect_rollouts``, ``train``), and each call visits
-        every module of the actor and the critic (0.2-0.3 ms for the attention networks). A submodule switched on its
-        own (``policy.critic.features_extractor.train()``) is then left as it is: switch the policy instead.
-
-        :param mode: training (``True``) or evaluation mode
-        """
-        if self.training == mode and self.actor.training == mode and self.critic.training == mode:
-            return
-        super().set_training_mode(mode)
-
     def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> QuantileEnsembleCritic:  # type: ignore[override]
         critic_kwargs = self._update_features_extractor(self.critic_kwargs, features_extractor)
         return QuantileEnsembleCritic(
