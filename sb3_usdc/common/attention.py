@@ -34,17 +34,9 @@ from sb3_usdc.envs.layout import (
 )
 
 
-def _relu() -> nn.ReLU:
-    """
-    ``nn.ReLU(inplace=True)``: every ReLU of the extractor follows a layer whose backward pass does not need its output
-    (a linear layer, a layer norm, a sum), so it may overwrite it: the same numbers without one allocation per layer.
-    """
-    return nn.ReLU(inplace=True)
-
-
 def _mlp(in_dim: int, out_dim: int) -> nn.Sequential:
     """Two-layer FC embedding ``Linear -> ReLU -> Linear -> ReLU`` (the "FC Embedding Layers" of Fig. 3)."""
-    return nn.Sequential(nn.Linear(in_dim, out_dim), _relu(), nn.Linear(out_dim, out_dim), _relu())
+    return nn.Sequential(nn.Linear(in_dim, out_dim), nn.ReLU(), nn.Linear(out_dim, out_dim), nn.ReLU())
 
 
 def cosine_positional_encoding(n_positions: int, dim: int) -> th.Tensor:
@@ -187,7 +179,7 @@ class WaypointEncoder(nn.Module):
     def __init__(self, n_waypoints: int, embed_dim: int) -> None:
         super().__init__()
         self.embed = nn.Linear(len(WAYPOINT_FEATURES), embed_dim)
-        self.mlp = nn.Sequential(_relu(), nn.Linear(embed_dim, embed_dim), _relu())
+        self.mlp = nn.Sequential(nn.ReLU(), nn.Linear(embed_dim, embed_dim), nn.ReLU())
         self.register_buffer("positional_encoding", cosine_positional_encoding(n_waypoints, embed_dim), persistent=False)
         self.weight_logits = nn.Parameter(th.zeros(n_waypoints))
 
@@ -255,10 +247,10 @@ class IntersectionAttentionExtractor(BaseFeaturesExtractor):
         self.self_attention = MaskedMultiHeadAttention(embed_dim, n_heads)
         self.ego_attention = MaskedMultiHeadAttention(embed_dim, n_heads)
         self.waypoint_encoder = WaypointEncoder(layout.n_waypoints, embed_dim)
-        self.task_encoder = nn.Sequential(nn.Linear(len(TASKS), embed_dim), _relu())
-        self.control_encoder = nn.Sequential(nn.Linear(len(CONTROL_FEATURES), embed_dim), _relu())
+        self.task_encoder = nn.Sequential(nn.Linear(len(TASKS), embed_dim), nn.ReLU())
+        self.control_encoder = nn.Sequential(nn.Linear(len(CONTROL_FEATURES), embed_dim), nn.ReLU())
         norm: list[nn.Module] = [nn.LayerNorm(features_dim)] if layer_norm else []
-        self.head = nn.Sequential(nn.Linear(4 * embed_dim, features_dim), *norm, _relu())
+        self.head = nn.Sequential(nn.Linear(4 * embed_dim, features_dim), *norm, nn.ReLU())
 
     def forward(self, observations: th.Tensor) -> th.Tensor:
         """

@@ -97,9 +97,7 @@ def create_ensemble_mlp(
         layers.append(EnsembleLinear(n_members, last, width, trainable))
         if layer_norm:
             layers.append(EnsembleLayerNorm(n_members, width))
-        # a ReLU overwrites its input: the linear layer and the layer norm before it do not need their output for
-        # their backward pass (the same numbers, one allocation fewer per layer)
-        layers.append(nn.ReLU(inplace=True) if activation_fn is nn.ReLU else activation_fn())
+        layers.append(activation_fn())
         last = width
     layers.append(EnsembleLinear(n_members, last, output_dim, trainable))
     return nn.Sequential(*layers)
