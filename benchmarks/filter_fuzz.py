@@ -42,7 +42,8 @@ import torch
 from sb3_usdc.envs import ENV_ID, register_envs
 from sb3_usdc.envs.drivers import LaneFollower, RuleBasedExpert
 from sb3_usdc.safety.filter import FilterResult, SafetyFilter
-from sb3_usdc.safety.ladder import BACKENDS, LEAST_VIOLATION_SPEED, LinearRows, lattice_violations
+from sb3_usdc.safety.ladder import BACKENDS, LEAST_VIOLATION_SPEED, LinearRows
+from sb3_usdc.safety.pareto import admissible_actions, lattice_violations
 from sb3_usdc.safety.synthetic import random_scenes
 from sb3_usdc.scene import Scene
 
@@ -111,9 +112,10 @@ def violated_classes(flt: SafetyFilter, scene: Scene, u: np.ndarray, margin: flo
 def raw_soft_evidence(flt: SafetyFilter, scene: Scene, u_rl: np.ndarray, grid: int = GRID) -> dict[str, Any]:
     """
     Is there a better action than ``u_RL`` where the soft stage returns it as it is? A search of the filter's own box
-    (:meth:`SafetyFilter.qp_box` with its steering limits) on a ``grid x grid`` lattice plus ``u_RL``, on the exact
-    rows at the soft stage's margin ``W(0)``, violations normalised by the rows' gradient norms at ``u_RL`` (the
-    filter's units):
+    (:meth:`SafetyFilter.qp_box` with its steering limits), of the actions that do not reverse the ego within the step
+    (:func:`~sb3_usdc.safety.pareto.admissible_actions`, ``u_RL`` judged as the ego carries it out), on a ``grid x
+    grid`` lattice plus ``u_RL``, on the exact rows at the soft stage's margin ``W(0)``, violations normalised by the
+    rows' gradient norms at ``u_RL`` (the filter's units):
 
     * ``reachable``: some lattice action meets every row ``u_RL`` breaks;
     * ``best_gain``: the largest drop of the total violation (all rows) over the lattice, as a share of ``u_RL``'s;
@@ -128,7 +130,8 @@ def raw_soft_evidence(flt: SafetyFilter, scene: Scene, u_rl: np.ndarray, grid: i
     rows, _ = flt.rows(scene)
     margin = flt.margin(scene.dt, 0.0)
     norms = LinearRows.around(rows, target).norms
-    _, lattice, own = lattice_violations(rows, target, low, high, margin, norms, grid)
+    low, carried_out = admissible_actions(low, high, target, float(scene.ego_state[2]), scene.dt)
+    _, lattice, own = lattice_violations(rows, carried_out, low, high, margin, norms, grid)
     violation = np.hstack([lattice, own[:, None]])  # (rows, points), the last point u_RL
     broken = own > flt.tol
     total, own_total = violation.sum(axis=0), own.sum()
@@ -168,16 +171,24 @@ def summarise_evidence(cases: list[dict[str, Any]]) -> dict[str, Any]:
     return summary
 
 
-def fuzz(problems: list[tuple[Scene, np.ndarray, str]], seed: int = 0, row_sets: tuple[str, ...] = ROW_SETS) -> dict[str, Any]:
+def fuzz(
+    problems: list[tuple[Scene, np.ndarray, str]],
+    seed: int = 0,
+    row_sets: tuple[str, ...] = ROW_SETS,
+    margins: tuple[str, ...] = ("direct", "usdc"),
+) -> dict[str, Any]:
     """
     Solve every problem with both back-ends in every configuration: counts of agreement (stage and executed label),
     of stages and of raw soft ``u_RL`` (with :func:`raw_soft_evidence` for the real ones, fast back-end).
+
+    :param margins: the margins of :data:`CONFIGS` to run (the raw soft ``u_RL`` do not depend on it: the soft stage
+        uses ``W(0)``)
     """
     rng = np.random.default_rng(seed + 2)
     percentiles = rng.uniform(0.0, 1.0, len(problems))
     results: dict[str, Any] = {}
     for rows in row_sets:
-        for margin, gain in CONFIGS:
+        for margin, gain in (config for config in CONFIGS if config[0] in margins):
             key = f"{rows}/{margin}/gain{gain:g}"
             filters = {b: SafetyFilter(constraints=rows, margin_gain=gain, backend=b) for b in BACKENDS}
             counts: Counter = Counter()
@@ -241,13 +252,16 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=None, help="JSON file for the results")
     parser.add_argument("--rows", nargs="+", choices=ROW_SETS, default=list(ROW_SETS), help="row sets to fuzz")
+    parser.add_argument(
+        "--margins", nargs="+", choices=("direct", "usdc"), default=["direct", "usdc"], help="margins of CONFIGS to run"
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     start = time.perf_counter()
     problems = [(s, u, "real") for s, u, _ in real_problems(args.real, args.seed)]
     problems += [(s, u, "synthetic") for s, u in synthetic_problems(args.synthetic, args.seed)]
     print(f"{len(problems)} problems collected in {time.perf_counter() - start:.0f} s", flush=True)
-    results = fuzz(problems, args.seed, tuple(args.rows))
+    results = fuzz(problems, args.seed, tuple(args.rows), tuple(args.margins))
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         summary = {"args": vars(args) | {"out": str(args.out)}, "n_problems": len(problems), "results": results}

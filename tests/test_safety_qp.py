@@ -421,6 +421,7 @@ def linear_ladder(
     target: np.ndarray,
     statuses: list | None = None,
     speed: float = 8.0,
+    dt: float = 0.1,
     lane: np.ndarray | None = None,
     clearing: np.ndarray | None = None,
     contact_time=None,
@@ -434,7 +435,7 @@ def linear_ladder(
     clearing = np.zeros(len(rhs), dtype=bool) if clearing is None else clearing
     problem = LadderProblem(
         rows=rows, linear=LinearRows.around(rows, target), road=road, lane=lane, clearing=clearing, low=LOW, high=HIGH,
-        target=target, w_full=0.0, w_plain=0.0, speed=speed, contact_time=contact_time,
+        target=target, w_full=0.0, w_plain=0.0, speed=speed, dt=dt, contact_time=contact_time,
     )  # fmt: skip
     log = SolveLog()
     outcome = flt.ladder.run(problem, log)
@@ -571,10 +572,10 @@ def test_soft_stage_stays_well_scaled_with_unreachable_rows():
     assert "soft:pareto" in statuses
     np.testing.assert_allclose(outcome.u, [HIGH[0], 0.5])  # the nearest steering to u_RL's that meets its row
     assert outcome.max_violation == pytest.approx(1e6 - HIGH[0]) and not outcome.meets_rows
-    # (nearly) at rest no search: the rows' input terms are then those of a car that could roll backwards
-    outcome = linear_ladder(flt, matrix, rhs, np.zeros(2, dtype=bool), target, statuses := [], speed=0.5)
-    assert "soft:pareto" not in statuses
-    np.testing.assert_array_equal(outcome.u, target)
+    # at rest the same: the better action accelerates (an acceleration below -v / dt would only reverse the ego)
+    outcome = linear_ladder(flt, matrix, rhs, np.zeros(2, dtype=bool), target, statuses := [], speed=0.0)
+    assert "soft:pareto" in statuses
+    np.testing.assert_allclose(outcome.u, [HIGH[0], 0.5])
 
 
 def test_least_violation_steering_on_hand_made_rows():

@@ -291,6 +291,7 @@ class SafetyFilter:
             w_full=w_full,
             w_plain=w_plain,
             speed=float(scene.ego_state[2]),
+            dt=float(scene.dt),
         )
         log = SolveLog()
         return self._result(self.ladder.run(problem, log), target, log, w_full, len(road), min_h)

@@ -20,11 +20,12 @@ returned because a solve failed):
    (Clarabel) for ``"cvxpy"``. The solution is accepted only if its soft objective is no worse than that of the two ends of its
    acceleration range (a certificate against solvers that report success with a wrong point), and replaced by an
    end of that range where the end is no worse. Where that end is ``u_RL`` itself (the violated rows are ones braking
-   makes worse or cannot change, or ``u_RL`` already brakes fully), the action of the whole box that breaks no exact
-   row more than ``u_RL`` and their total less (:func:`pareto_improvement`, a :data:`PARETO_GRID` lattice; status
-   ``soft:pareto``: steering back towards the lane, keeping speed for a vehicle closing in from behind) when the ego
-   moves at :data:`LEAST_VIOLATION_SPEED` or more, and ``u_RL`` as it is where no such action exists or the ego is
-   (nearly) at rest: ``intervened=False``, ``meets_rows=False``.
+   makes worse or cannot change, or ``u_RL`` already brakes fully), the action of the box that breaks no exact row
+   more than ``u_RL`` and their total less (:func:`~sb3_usdc.safety.pareto.pareto_improvement`, a
+   :data:`~sb3_usdc.safety.pareto.PARETO_GRID` lattice; status ``soft:pareto``: steering back towards the lane,
+   keeping speed for a vehicle closing in from behind), among the actions that do not reverse the ego within the step
+   (acceleration ``>= -v / dt``, :func:`~sb3_usdc.safety.pareto.admissible_actions`), and ``u_RL`` as it is where no
+   such action exists: ``intervened=False``, ``meets_rows=False``.
 5. ``"emergency"``: full braking ``a_lon = a_min`` with the soft stage's steering. Pure numpy, it cannot fail.
 
 **Clearing the conflict zone** (issue 17, item 4; path rows only): where clearing rows are violated (a crossing
@@ -52,6 +53,7 @@ import numpy as np
 from sb3_usdc.safety.constraints import TTCBFRows, normalize_rows, row_violation
 from sb3_usdc.safety.cvxpy_backend import CvxpyQP
 from sb3_usdc.safety.daqp_backend import DaqpQP
+from sb3_usdc.safety.pareto import PARETO_GRID, admissible_actions, pareto_improvement
 from sb3_usdc.safety.qp import FEASIBILITY_TOL, ExactQP, ExactSoftQP, QPSolution
 
 BACKENDS = ("fast", "cvxpy", "daqp")
@@ -61,8 +63,6 @@ SOFT_STEERINGS = ("road", "rl")
 STAGES = ("none", "hard", "relaxed", "soft", "emergency")
 LEAST_VIOLATION_SPEED = 1.0
 """Speed (m/s) from which the soft stage steers to break the road rows least where no steering meets them."""
-PARETO_GRID = 41
-"""Lattice points per input of the search for an action better than a raw ``u_RL`` (:func:`pareto_improvement`)."""
 
 
 def least_violation_steering(
@@ -93,57 +93,6 @@ def least_violation_steering(
     # equal up to rounding (rows nearly independent of the steering, e.g. at rest): the nearest to the preferred
     least = violation <= violation.min() + 1e-9 * (1.0 + violation.min())
     return float(points[least][np.argmin(np.abs(points[least] - preferred))])
-
-
-def lattice_violations(
-    rows: TTCBFRows, target: np.ndarray, low: np.ndarray, high: np.ndarray, margin: float, norms: np.ndarray, grid: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """
-    The normalised violations ``max(0, -(g_i(u) - margin) / norms_i)`` of the exact rows at the points of a ``grid x
-    grid`` lattice of the box ``[low, high]`` and at ``target`` (:func:`pareto_improvement`).
-
-    :return: the lattice points, shape (grid^2, 2), their violations, shape (k, grid^2), and those of ``target``,
-        shape (k,)
-    """
-    a, t = np.meshgrid(np.linspace(low[0], high[0], grid), np.linspace(low[1], high[1], grid))
-    points = np.column_stack([a.ravel(), t.ravel()])
-    violation = np.maximum(0.0, -(rows.values_at(np.vstack([points, target])) - margin) / norms[:, None])
-    return points, violation[:, :-1], violation[:, -1]
-
-
-def pareto_improvement(
-    rows: TTCBFRows, target: np.ndarray, low: np.ndarray, high: np.ndarray, margin: float, norms: np.ndarray, grid: int
-) -> np.ndarray | None:
-    """
-    An action that breaks the exact rows ``g_i(u) >= margin`` less than ``target`` does, in every row's sense: of the
-    points of two ``grid x grid`` lattices, one of the box ``[low, high]`` and one of the box a twentieth of its size
-    around ``target`` (where the actions that make no row worse are often a thin sliver next to ``target``), those
-    that make no row's violation worse than at ``target``, the one of the smallest total violation (normalised by
-    ``norms``, the rows' gradient norms at ``target``), the nearest to ``target`` among equal ones. A search, exact to
-    the lattices: the rows are quadratic in ``u`` and the problem is small (2 inputs), so no solver is trusted with it.
-
-    :param rows: the exact TTCBF rows
-    :param target: the action to improve on (the clipped ``u_RL``), QP units
-    :param low: lower end of the box (QP units)
-    :param high: upper end
-    :param margin: the stages' margin (``W(0)`` at the soft stage)
-    :param norms: the rows' gradient norms (the filter's normalisation), shape (k,)
-    :param grid: lattice points per input
-    :return: the action, or None where no lattice point lowers the total violation by more than 1e-9 of it
-    """
-    near = (high - low) / 40.0
-    points, violation, own = lattice_violations(rows, target, low, high, margin, norms, grid)
-    local_points, local, _ = lattice_violations(
-        rows, target, np.maximum(low, target - near), np.minimum(high, target + near), margin, norms, grid
-    )
-    points, violation = np.vstack([points, local_points]), np.hstack([violation, local])
-    total, own_total = violation.sum(axis=0), own.sum()
-    no_worse = np.all(violation <= own[:, None] + 1e-12, axis=0) & np.all(np.isfinite(violation), axis=0)
-    if not np.isfinite(own_total) or not np.any(no_worse) or total[no_worse].min() >= own_total * (1.0 - 1e-9):
-        return None
-    best = no_worse & (total <= total[no_worse].min() + 1e-9 * own_total)
-    candidates = points[best]
-    return candidates[np.argmin(np.sum((candidates - target) ** 2, axis=1))]
 
 
 def make_backend(name: str, n_rows: int, soft_penalty: float = 100.0) -> ExactQP | CvxpyQP | DaqpQP:
@@ -209,6 +158,7 @@ class LadderProblem:
     :param w_full: ``W(sigma_JU)``
     :param w_plain: ``W(0)``
     :param speed: the ego's speed (m/s)
+    :param dt: the step (s)
     """
 
     rows: TTCBFRows
@@ -222,6 +172,7 @@ class LadderProblem:
     w_full: float
     w_plain: float
     speed: float
+    dt: float
     contact_time: Callable[[np.ndarray], np.ndarray] | None = None
 
 
@@ -406,19 +357,19 @@ class InfeasibilityLadder:
     def _better_than_rl(self, problem: LadderProblem, log: SolveLog) -> np.ndarray:
         """
         Where braking cannot improve on ``u_RL``: the action of the box that breaks no exact row more than ``u_RL``
-        and their total less (:func:`pareto_improvement`, margin ``W(0)``), e.g. steering back towards the lane or
-        keeping speed for a vehicle closing in from behind; ``u_RL`` itself where none does.
+        and their total less (:func:`~sb3_usdc.safety.pareto.pareto_improvement`, margin ``W(0)``), e.g. steering
+        back towards the lane or keeping speed for a vehicle closing in from behind; ``u_RL`` itself where none does.
+        Only actions that do not reverse the ego within the step are searched, and ``u_RL`` is judged as the ego
+        carries it out (:func:`~sb3_usdc.safety.pareto.admissible_actions`): at rest the rows' model moves the ego
+        backwards under a negative acceleration, and a search of the whole box then braked with full lock at the stop
+        line and held the ego for good (census: 4 more frozen left turns in 200).
         """
         target = problem.target
-        if problem.speed < LEAST_VIOLATION_SPEED:
-            # at (nearly) rest the rows see the inputs only through their dt^2 terms, where a negative acceleration
-            # moves the ego backwards, which the car does not do: the search then brakes with full lock and holds
-            # the ego for good (census: 4 more frozen left turns in 200)
-            return target
         if self._outcome(problem, target, "soft", problem.w_plain, problem.linear, 1).meets_rows:
             return target
+        low, carried_out = admissible_actions(problem.low, problem.high, target, problem.speed, problem.dt)
         better = pareto_improvement(
-            problem.rows, target, problem.low, problem.high, problem.w_plain, problem.linear.norms, PARETO_GRID
+            problem.rows, carried_out, low, problem.high, problem.w_plain, problem.linear.norms, PARETO_GRID
         )
         if better is None:
             return target
