@@ -20,10 +20,15 @@ the returned actions where the stages agree, and the share of real problems wher
 it is although it breaks a row (``soft``, not intervened, not meeting the rows) per back-end, with the classes of
 the rows it breaks.
 
+With ``--closed-loop N`` it counts instead, among all filter calls of ``N`` closed-loop episodes per task (the
+shipped model behind the filter in mode ``usdc``, 10 Hz, episode ``i`` reset with seed ``--seed + i`` as in the
+collision census), the stages and the raw soft ``u_RL`` (:func:`closed_loop`).
+
 Usage (one core, ~5 minutes on the shared 2-core machine: 48 s to collect 14,000 problems, 27-66 s per
 configuration; ``benchmarks/RESULTS.md``, "Safety-filter fuzz")::
 
     OMP_NUM_THREADS=1 python -m benchmarks.filter_fuzz --real 6000 --synthetic 2000 --out benchmarks/results/filter_fuzz.json
+    OMP_NUM_THREADS=1 python -m benchmarks.filter_fuzz --closed-loop 50 --seed 20000 --tasks left straight --out X.json
 """
 
 from __future__ import annotations
@@ -39,8 +44,9 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from sb3_usdc.envs import ENV_ID, register_envs
+from sb3_usdc.envs import ENV_ID, TASKS, register_envs
 from sb3_usdc.envs.drivers import LaneFollower, RuleBasedExpert
+from sb3_usdc.evaluate import load_model, make_test_env
 from sb3_usdc.safety.filter import FilterResult, SafetyFilter
 from sb3_usdc.safety.ladder import BACKENDS, LEAST_VIOLATION_SPEED, LinearRows
 from sb3_usdc.safety.pareto import admissible_actions, lattice_violations
@@ -245,6 +251,36 @@ def fuzz(
     return results
 
 
+def closed_loop(episodes: int, seed: int, tasks: tuple[str, ...], model_path: str) -> dict[str, Any]:
+    """
+    Per task, the filter calls of ``episodes`` closed-loop episodes (the model of ``model_path`` behind the filter in
+    mode ``usdc``, default rows, 10 Hz; episode ``i`` reset with seed ``seed + i``): their stages and executed labels,
+    and the raw soft ``u_RL`` (stage ``soft``, not intervened: ``u_RL`` executed as it is although it breaks a row).
+    """
+    model = load_model(model_path, "usdc")
+    results: dict[str, Any] = {}
+    for task in tasks:
+        env = make_test_env(task, "usdc", model)
+        counts: Counter = Counter()
+        start = time.perf_counter()
+        for episode in range(episodes):
+            obs, _ = env.reset(seed=seed + episode)
+            done = False
+            while not done:
+                obs, _, terminated, truncated, info = env.step(model.predict(obs, deterministic=True)[0])
+                done = terminated or truncated
+                safety = info["safety"]
+                counts["calls"] += 1
+                counts[f"stage:{safety['stage']}"] += 1
+                counts[f"executed:{safety['executed']}"] += 1
+                counts["raw_soft"] += safety["stage"] == "soft" and not safety["intervened"]
+        env.close()
+        results[task] = {"counts": dict(counts), "raw_soft_share": counts["raw_soft"] / max(counts["calls"], 1)}
+        print(f"{task}: {counts['raw_soft']} raw soft u_RL in {counts['calls']} filter calls; {dict(counts)}; "
+              f"{time.perf_counter() - start:.0f} s", flush=True)  # fmt: skip
+    return results
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--real", type=int, default=6000, help="environment steps to collect (2 problems each)")
@@ -255,8 +291,17 @@ def main() -> None:
     parser.add_argument(
         "--margins", nargs="+", choices=("direct", "usdc"), default=["direct", "usdc"], help="margins of CONFIGS to run"
     )
+    parser.add_argument("--closed-loop", type=int, default=0, help="episodes per task of the closed-loop count instead")
+    parser.add_argument("--tasks", nargs="+", choices=TASKS, default=["left", "straight"], help="closed-loop tasks")
+    parser.add_argument("--model", default="sb3_usdc/data/usdc_intersection.zip", help="closed-loop model")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    if args.closed_loop > 0:
+        results = closed_loop(args.closed_loop, args.seed, tuple(args.tasks), args.model)
+        if args.out is not None:
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.write_text(json.dumps({"args": vars(args) | {"out": str(args.out)}, "results": results}, indent=1))
+        return
     start = time.perf_counter()
     problems = [(s, u, "real") for s, u, _ in real_problems(args.real, args.seed)]
     problems += [(s, u, "synthetic") for s, u in synthetic_problems(args.synthetic, args.seed)]
