@@ -12,19 +12,20 @@ from sb3_usdc.safety.synthetic import SyntheticSceneEnv
 LOW, HIGH = np.array([-5.0, -1.0]), np.array([3.0, 1.0])
 
 
-def test_admissible_actions_stop_the_ego_within_the_step_at_most():
-    # at 2 m/s and dt = 0.1 s, a = -20 stops the ego at the end of the step; the box's -5 does not: unchanged
+def test_admissible_actions_brake_no_harder_than_u_rl_and_never_reverse():
+    # at 2 m/s and dt = 0.1 s, a = -20 stops the ego at the end of the step, the box's -5 does not: u_RL's -5 as it is,
+    # and the search brakes no harder
     low, target = admissible_actions(LOW, HIGH, np.array([-5.0, 0.3]), 2.0, 0.1)
-    np.testing.assert_array_equal(low, LOW)
+    np.testing.assert_array_equal(low, [-5.0, -1.0])
     np.testing.assert_array_equal(target, [-5.0, 0.3])
-    # at 0.2 m/s the ego stops at a = -2: harder braking stops it as well (its speed is clipped at 0), the rows'
+    # at 0.2 m/s the ego stops at a = -2: harder braking stops it as well (its speed is clipped at 0), while the rows'
     # double integrator would reverse it; u_RL's -5 is carried out as -2
     low, target = admissible_actions(LOW, HIGH, np.array([-5.0, 0.3]), 0.2, 0.1)
     np.testing.assert_allclose(low, [-2.0, -1.0])
     np.testing.assert_allclose(target, [-2.0, 0.3])
-    # at rest: no negative acceleration; a throttle is kept
+    # at rest a throttle is kept, and the search takes no less
     low, target = admissible_actions(LOW, HIGH, np.array([1.5, 0.3]), 0.0, 0.2)
-    np.testing.assert_array_equal(low, [0.0, -1.0])
+    np.testing.assert_array_equal(low, [1.5, -1.0])
     np.testing.assert_array_equal(target, [1.5, 0.3])
 
 
@@ -39,15 +40,15 @@ def linear_problem(matrix: np.ndarray, rhs: np.ndarray, target: np.ndarray, spee
 
 
 @pytest.mark.parametrize("backend", ["fast", "cvxpy"])
-def test_the_search_does_not_reverse_a_car_at_rest(backend):
+def test_the_search_neither_reverses_nor_holds_a_car_at_rest(backend):
     """
     A car at the line with u_RL's throttle a = 2 and three corridor rows it breaks: -a >= 1 (in the rows' double
     integrator a negative acceleration moves the ego back into its lane), t >= 0.5 (steer back) and 0 >= 1 (a row no
     input changes, so no action meets every row). Searched over the whole box, the first two are met at a <= -1,
-    t >= 0.5, and the best action is braking with the steering 0.5: violations (0, 0, 1) (the session 8 search, which
-    held such a car at the line for good). The car does not reverse: at rest the admissible actions have a >= 0,
-    where -a >= 1 is broken by 1 + a, least at a = 0 (standing), t = 0.5: violations (1, 0, 1) against u_RL's
-    (3, 0.5, 1).
+    t >= 0.5: braking with the steering 0.5, violations (0, 0, 1) (the session 8 search, which held such a car at
+    the line for good). The car does not reverse: standing (a = 0, t = 0.5; violations (1, 0, 1)) is what braking
+    does at rest, and it holds the car as well. The search brakes no harder than u_RL: a in [2, 3], where -a >= 1
+    only gets worse, so a = 2 with t = 0.5: violations (3, 0, 1) against u_RL's (3, 0.5, 1), the steering alone.
     """
     flt = SafetyFilter(backend=backend, soft_steering="rl")
     matrix, rhs = np.array([[-1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]), np.array([1.0, 0.5, 1.0])
@@ -55,15 +56,13 @@ def test_the_search_does_not_reverse_a_car_at_rest(backend):
     problem = linear_problem(matrix, rhs, target, speed=0.0)
     whole_box = pareto_improvement(problem.rows, target, LOW, HIGH, 0.0, problem.linear.norms, PARETO_GRID)
     np.testing.assert_allclose(whole_box, [-1.0, 0.5])  # the nearest of the actions that meet the first two rows
-    log = SolveLog()
-    outcome = flt.ladder.run(problem, log)
-    assert outcome.stage == "soft" and "soft:pareto" in log.statuses and not outcome.meets_rows
-    np.testing.assert_allclose(outcome.u, [0.0, 0.5], atol=1e-12)
-    # creeping at 0.5 m/s (dt = 0.1 s): the ego may brake down to a = -5, the box's end, where the row is met
-    creeping = flt.ladder.run(linear_problem(matrix, rhs, target, speed=0.5), SolveLog())
-    np.testing.assert_allclose(creeping.u, [-1.0, 0.5])
-    # at 0.2 m/s it stops at a = -2 at the earliest: -a >= 1 is met from a = -1 on, so again [-1, 0.5]
-    np.testing.assert_allclose(flt.ladder.run(linear_problem(matrix, rhs, target, speed=0.2), SolveLog()).u, [-1.0, 0.5])
+    standing = pareto_improvement(problem.rows, target, np.array([0.0, -1.0]), HIGH, 0.0, problem.linear.norms, PARETO_GRID)
+    np.testing.assert_allclose(standing, [0.0, 0.5])  # a >= -v / dt alone
+    for speed in (0.0, 0.5, 8.0):
+        log = SolveLog()
+        outcome = flt.ladder.run(linear_problem(matrix, rhs, target, speed=speed), log)
+        assert outcome.stage == "soft" and "soft:pareto" in log.statuses and not outcome.meets_rows
+        np.testing.assert_allclose(outcome.u, [2.0, 0.5], atol=1e-12)
 
 
 def test_no_better_action_for_a_follower_at_rest_behind_a_car_waiting_at_the_line():
@@ -73,7 +72,7 @@ def test_no_better_action_for_a_follower_at_rest_behind_a_car_waiting_at_the_lin
     lock swings the ego's front circle away from the car (the terms a t of the offset circles) while the whole ego
     rolls back: the whole-box search returns that. The car stands still under any braking, and at rest every input
     term of the rows has a factor a: with a = 0 (u_RL as carried out) no steering changes a row, and the search over
-    a >= 0 finds nothing better, so u_RL goes through, labelled rl-unsafe.
+    a >= 0 finds nothing better (moving on only closes in on the car), so u_RL goes through, labelled rl-unsafe.
     """
     env = SyntheticSceneEnv(ego_state=(0.0, 0.0, 0.0, 0.0), vehicles=((6.0, 0.8, 0.0, 0.0),), dt=0.1)
     env.reset(seed=0)

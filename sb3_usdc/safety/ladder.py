@@ -23,9 +23,10 @@ returned because a solve failed):
    makes worse or cannot change, or ``u_RL`` already brakes fully), the action of the box that breaks no exact row
    more than ``u_RL`` and their total less (:func:`~sb3_usdc.safety.pareto.pareto_improvement`, a
    :data:`~sb3_usdc.safety.pareto.PARETO_GRID` lattice; status ``soft:pareto``: steering back towards the lane,
-   keeping speed for a vehicle closing in from behind), among the actions that do not reverse the ego within the step
-   (acceleration ``>= -v / dt``, :func:`~sb3_usdc.safety.pareto.admissible_actions`), and ``u_RL`` as it is where no
-   such action exists: ``intervened=False``, ``meets_rows=False``.
+   keeping speed for a vehicle closing in from behind), among the actions that brake no harder than ``u_RL`` as the
+   car carries it out (an acceleration below ``-v / dt`` would reverse the ego in the rows' model; it stops the car:
+   :func:`~sb3_usdc.safety.pareto.admissible_actions`), and ``u_RL`` as it is where no such action exists:
+   ``intervened=False``, ``meets_rows=False``.
 5. ``"emergency"``: full braking ``a_lon = a_min`` with the soft stage's steering. Pure numpy, it cannot fail.
 
 **Clearing the conflict zone** (issue 17, item 4; path rows only): where clearing rows are violated (a crossing
@@ -359,10 +360,11 @@ class InfeasibilityLadder:
         Where braking cannot improve on ``u_RL``: the action of the box that breaks no exact row more than ``u_RL``
         and their total less (:func:`~sb3_usdc.safety.pareto.pareto_improvement`, margin ``W(0)``), e.g. steering
         back towards the lane or keeping speed for a vehicle closing in from behind; ``u_RL`` itself where none does.
-        Only actions that do not reverse the ego within the step are searched, and ``u_RL`` is judged as the ego
-        carries it out (:func:`~sb3_usdc.safety.pareto.admissible_actions`): at rest the rows' model moves the ego
-        backwards under a negative acceleration, and a search of the whole box then braked with full lock at the stop
-        line and held the ego for good (census: 4 more frozen left turns in 200).
+        ``u_RL`` is judged as the ego carries it out and only actions that brake no harder are searched
+        (:func:`~sb3_usdc.safety.pareto.admissible_actions`): at rest the rows' model moves the ego backwards under a
+        negative acceleration, and a search of the whole box braked with full lock at the stop line and held the ego
+        for good (census: 4 more frozen left turns in 200); a search of the actions that do not reverse it held it
+        standing, for a lane-corridor row, which braking is not to answer.
         """
         target = problem.target
         if self._outcome(problem, target, "soft", problem.w_plain, problem.linear, 1).meets_rows:

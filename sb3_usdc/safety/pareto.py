@@ -3,9 +3,9 @@ The soft stage's search for an action better than a raw ``u_RL`` on every row (i
 
 Where the braking-only soft stage cannot improve on ``u_RL`` (the violated rows are ones braking makes worse or cannot
 change), :func:`pareto_improvement` searches the box for an action that breaks no exact row more and their total
-less. Only actions the car can carry out are searched (:func:`admissible_actions`): the rows' inputs enter through
-``dt h_dot + dt^2 / 2 h_ddot`` (E25), the expansion of a double integrator in which an acceleration below ``-v / dt``
-reverses the ego within the step, while the ego of E23 stops at 0 and stays
+less, among the actions that brake no harder than ``u_RL`` as the car carries it out (:func:`admissible_actions`): the
+rows' inputs enter through ``dt h_dot + dt^2 / 2 h_ddot`` (E25), the expansion of a double integrator in which an
+acceleration below ``-v / dt`` reverses the ego within the step, while the ego of E23 stops at 0 and stays
 (:class:`~sb3_usdc.envs.vehicles.KinematicBicycleVehicle` clips its speed to ``[0, MAX_SPEED]``).
 """
 
@@ -23,25 +23,29 @@ def admissible_actions(
     low: np.ndarray, high: np.ndarray, target: np.ndarray, speed: float, dt: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """
-    The box of the actions that do not reverse the ego within one step, and ``target`` as the ego carries it out.
+    ``target`` as the ego carries it out, and the box of the actions the search may take instead: those that brake
+    no harder than it.
 
     In the rows' model (E25, ``dt h_dot + dt^2 / 2 h_ddot`` with ``h_ddot`` linear in ``a``) the ego moves
-    ``v dt + a dt^2 / 2`` along its heading within the step, backwards for ``a < -2 v / dt`` and already at
-    ``a = -v / dt`` with zero speed at the end of the step (``v + a dt = 0``). The car does not reverse: its speed is
-    clipped at 0, so any stronger braking stops it within the step as well, and at rest a negative acceleration
-    holds it. The lower end of the acceleration range is therefore ``-v / dt`` (within the box), and an acceleration
-    of ``target`` below it is read as ``-v / dt`` (at rest: 0, standing still), where the rows' model and the car
-    agree on a stop at the end of the step.
+    ``v dt + a dt^2 / 2`` along its heading within the step, backwards for ``a < -2 v / dt``, and it has stopped at the
+    end of the step at ``a = -v / dt`` (``v + a dt = 0``). The car does not reverse: its speed is clipped at 0, so
+    any stronger braking stops it within the step as well, and at rest a negative acceleration holds it. An
+    acceleration of ``target`` below ``-v / dt`` is therefore read as ``-v / dt`` (at rest: 0, standing still), where
+    the rows' model and the car agree on a stop at the end of the step. The search starts from that acceleration:
+    braking is the soft problem's (which found that it cannot improve on ``target``), and braking for a row it does
+    not count, a lane-corridor row, holds the ego where it stands (census: at the stop line, for good).
 
     :param low: lower end of the box (QP units ``[a_lon, tan(delta_f)]``)
     :param high: upper end
     :param target: the action to improve on (the clipped ``u_RL``)
     :param speed: the ego's speed ``v`` (m/s, >= 0)
     :param dt: the step (s, > 0)
-    :return: the lower end of the admissible box, and ``target`` with its acceleration raised to that end
+    :return: the lower end of the box of the search, and ``target`` with its acceleration raised to ``-v / dt`` where
+        it is below
     """
     floor = float(np.clip(-speed / dt, low[0], high[0]))
-    return np.array([floor, low[1]]), np.array([max(float(target[0]), floor), float(target[1])])
+    carried_out = np.array([max(float(target[0]), floor), float(target[1])])
+    return np.array([carried_out[0], low[1]]), carried_out
 
 
 def lattice_violations(
