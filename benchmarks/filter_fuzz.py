@@ -118,14 +118,16 @@ def violated_classes(flt: SafetyFilter, scene: Scene, u: np.ndarray, margin: flo
 def raw_soft_evidence(flt: SafetyFilter, scene: Scene, u_rl: np.ndarray, grid: int = GRID) -> dict[str, Any]:
     """
     Is there a better action than ``u_RL`` where the soft stage returns it as it is? A search of the filter's own box
-    (:meth:`SafetyFilter.qp_box` with its steering limits), of the actions that do not reverse the ego within the step
-    (:func:`~sb3_usdc.safety.pareto.admissible_actions`, ``u_RL`` judged as the ego carries it out), on a ``grid x
+    (:meth:`SafetyFilter.qp_box` with its steering limits), of the actions that brake no harder than ``u_RL`` as the
+    ego carries it out (:func:`~sb3_usdc.safety.pareto.admissible_actions`: the soft stage's search), on a ``grid x
     grid`` lattice plus ``u_RL``, on the exact rows at the soft stage's margin ``W(0)``, violations normalised by the
     rows' gradient norms at ``u_RL`` (the filter's units):
 
     * ``reachable``: some lattice action meets every row ``u_RL`` breaks;
     * ``best_gain``: the largest drop of the total violation (all rows) over the lattice, as a share of ``u_RL``'s;
     * ``pareto_gain``: the same among actions that make no row worse (a "better action" in every row's sense);
+    * ``braking_pareto_gain``: ``pareto_gain`` over every action that does not reverse the ego (acceleration
+      ``>= -v / dt``, harder braking than ``u_RL`` included);
     * ``overlapping``: a broken row's ``h`` is already negative (the ego is over the line now: no input undoes that
       within one step);
     * ``slow``: the ego moves below ``LEAST_VIOLATION_SPEED`` (the soft stage then keeps u_RL's steering).
@@ -136,16 +138,21 @@ def raw_soft_evidence(flt: SafetyFilter, scene: Scene, u_rl: np.ndarray, grid: i
     rows, _ = flt.rows(scene)
     margin = flt.margin(scene.dt, 0.0)
     norms = LinearRows.around(rows, target).norms
-    low, carried_out = admissible_actions(low, high, target, float(scene.ego_state[2]), scene.dt)
-    _, lattice, own = lattice_violations(rows, carried_out, low, high, margin, norms, grid)
+    search_low, carried_out = admissible_actions(low, high, target, float(scene.ego_state[2]), scene.dt)
+    _, lattice, own = lattice_violations(rows, carried_out, search_low, high, margin, norms, grid)
     violation = np.hstack([lattice, own[:, None]])  # (rows, points), the last point u_RL
     broken = own > flt.tol
     total, own_total = violation.sum(axis=0), own.sum()
     no_worse = np.all(violation <= own[:, None] + 1e-12, axis=0)
+    stopping_low = np.array([min(-scene.ego_state[2] / scene.dt, carried_out[0]), low[1]])
+    _, braking, _ = lattice_violations(rows, carried_out, np.maximum(low, stopping_low), high, margin, norms, grid)
+    braking_no_worse = np.all(braking <= own[:, None] + 1e-12, axis=0)
+    braking_best = min(own_total, float(braking.sum(axis=0)[braking_no_worse].min(initial=np.inf)))
     return {
         "reachable": bool(np.any(np.all(violation[broken] <= flt.tol, axis=0))),
         "best_gain": float((own_total - total.min()) / own_total),
         "pareto_gain": float((own_total - total[no_worse].min()) / own_total),
+        "braking_pareto_gain": float((own_total - braking_best) / own_total),
         "overlapping": bool(np.any(rows.h[broken] < 0.0)),
         "slow": bool(scene.ego_state[2] < LEAST_VIOLATION_SPEED),
     }
@@ -173,6 +180,8 @@ def summarise_evidence(cases: list[dict[str, Any]]) -> dict[str, Any]:
             "median_best_gain": float(np.median([case["best_gain"] for case in group])),
             "max_pareto_gain": max(case["pareto_gain"] for case in group),
             "median_pareto_gain": float(np.median([case["pareto_gain"] for case in group])),
+            "max_braking_pareto_gain": max(case["braking_pareto_gain"] for case in group),
+            "median_braking_pareto_gain": float(np.median([case["braking_pareto_gain"] for case in group])),
         }
     return summary
 
