@@ -20,10 +20,15 @@ the returned actions where the stages agree, and the share of real problems wher
 it is although it breaks a row (``soft``, not intervened, not meeting the rows) per back-end, with the classes of
 the rows it breaks.
 
+With ``--closed-loop N`` it counts instead, among all filter calls of ``N`` closed-loop episodes per task (the
+shipped model behind the filter in mode ``usdc``, 10 Hz, episode ``i`` reset with seed ``--seed + i`` as in the
+collision census), the stages and the raw soft ``u_RL`` (:func:`closed_loop`).
+
 Usage (one core, ~5 minutes on the shared 2-core machine: 48 s to collect 14,000 problems, 27-66 s per
 configuration; ``benchmarks/RESULTS.md``, "Safety-filter fuzz")::
 
     OMP_NUM_THREADS=1 python -m benchmarks.filter_fuzz --real 6000 --synthetic 2000 --out benchmarks/results/filter_fuzz.json
+    OMP_NUM_THREADS=1 python -m benchmarks.filter_fuzz --closed-loop 50 --seed 20000 --tasks left straight --out X.json
 """
 
 from __future__ import annotations
@@ -39,10 +44,12 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from sb3_usdc.envs import ENV_ID, register_envs
+from sb3_usdc.envs import ENV_ID, TASKS, register_envs
 from sb3_usdc.envs.drivers import LaneFollower, RuleBasedExpert
+from sb3_usdc.evaluate import load_model, make_test_env
 from sb3_usdc.safety.filter import FilterResult, SafetyFilter
-from sb3_usdc.safety.ladder import BACKENDS, LEAST_VIOLATION_SPEED, LinearRows, lattice_violations
+from sb3_usdc.safety.ladder import BACKENDS, LEAST_VIOLATION_SPEED, LinearRows
+from sb3_usdc.safety.pareto import admissible_actions, lattice_violations
 from sb3_usdc.safety.synthetic import random_scenes
 from sb3_usdc.scene import Scene
 
@@ -111,13 +118,16 @@ def violated_classes(flt: SafetyFilter, scene: Scene, u: np.ndarray, margin: flo
 def raw_soft_evidence(flt: SafetyFilter, scene: Scene, u_rl: np.ndarray, grid: int = GRID) -> dict[str, Any]:
     """
     Is there a better action than ``u_RL`` where the soft stage returns it as it is? A search of the filter's own box
-    (:meth:`SafetyFilter.qp_box` with its steering limits) on a ``grid x grid`` lattice plus ``u_RL``, on the exact
-    rows at the soft stage's margin ``W(0)``, violations normalised by the rows' gradient norms at ``u_RL`` (the
-    filter's units):
+    (:meth:`SafetyFilter.qp_box` with its steering limits), of the actions that brake no harder than ``u_RL`` as the
+    ego carries it out (:func:`~sb3_usdc.safety.pareto.admissible_actions`: the soft stage's search), on a ``grid x
+    grid`` lattice plus ``u_RL``, on the exact rows at the soft stage's margin ``W(0)``, violations normalised by the
+    rows' gradient norms at ``u_RL`` (the filter's units):
 
     * ``reachable``: some lattice action meets every row ``u_RL`` breaks;
     * ``best_gain``: the largest drop of the total violation (all rows) over the lattice, as a share of ``u_RL``'s;
     * ``pareto_gain``: the same among actions that make no row worse (a "better action" in every row's sense);
+    * ``braking_pareto_gain``: ``pareto_gain`` over every action that does not reverse the ego (acceleration
+      ``>= -v / dt``, harder braking than ``u_RL`` included);
     * ``overlapping``: a broken row's ``h`` is already negative (the ego is over the line now: no input undoes that
       within one step);
     * ``slow``: the ego moves below ``LEAST_VIOLATION_SPEED`` (the soft stage then keeps u_RL's steering).
@@ -128,15 +138,21 @@ def raw_soft_evidence(flt: SafetyFilter, scene: Scene, u_rl: np.ndarray, grid: i
     rows, _ = flt.rows(scene)
     margin = flt.margin(scene.dt, 0.0)
     norms = LinearRows.around(rows, target).norms
-    _, lattice, own = lattice_violations(rows, target, low, high, margin, norms, grid)
+    search_low, carried_out = admissible_actions(low, high, target, float(scene.ego_state[2]), scene.dt)
+    _, lattice, own = lattice_violations(rows, carried_out, search_low, high, margin, norms, grid)
     violation = np.hstack([lattice, own[:, None]])  # (rows, points), the last point u_RL
     broken = own > flt.tol
     total, own_total = violation.sum(axis=0), own.sum()
     no_worse = np.all(violation <= own[:, None] + 1e-12, axis=0)
+    stopping_low = np.array([min(-scene.ego_state[2] / scene.dt, carried_out[0]), low[1]])
+    _, braking, _ = lattice_violations(rows, carried_out, np.maximum(low, stopping_low), high, margin, norms, grid)
+    braking_no_worse = np.all(braking <= own[:, None] + 1e-12, axis=0)
+    braking_best = min(own_total, float(braking.sum(axis=0)[braking_no_worse].min(initial=np.inf)))
     return {
         "reachable": bool(np.any(np.all(violation[broken] <= flt.tol, axis=0))),
         "best_gain": float((own_total - total.min()) / own_total),
         "pareto_gain": float((own_total - total[no_worse].min()) / own_total),
+        "braking_pareto_gain": float((own_total - braking_best) / own_total),
         "overlapping": bool(np.any(rows.h[broken] < 0.0)),
         "slow": bool(scene.ego_state[2] < LEAST_VIOLATION_SPEED),
     }
@@ -164,20 +180,30 @@ def summarise_evidence(cases: list[dict[str, Any]]) -> dict[str, Any]:
             "median_best_gain": float(np.median([case["best_gain"] for case in group])),
             "max_pareto_gain": max(case["pareto_gain"] for case in group),
             "median_pareto_gain": float(np.median([case["pareto_gain"] for case in group])),
+            "max_braking_pareto_gain": max(case["braking_pareto_gain"] for case in group),
+            "median_braking_pareto_gain": float(np.median([case["braking_pareto_gain"] for case in group])),
         }
     return summary
 
 
-def fuzz(problems: list[tuple[Scene, np.ndarray, str]], seed: int = 0, row_sets: tuple[str, ...] = ROW_SETS) -> dict[str, Any]:
+def fuzz(
+    problems: list[tuple[Scene, np.ndarray, str]],
+    seed: int = 0,
+    row_sets: tuple[str, ...] = ROW_SETS,
+    margins: tuple[str, ...] = ("direct", "usdc"),
+) -> dict[str, Any]:
     """
     Solve every problem with both back-ends in every configuration: counts of agreement (stage and executed label),
     of stages and of raw soft ``u_RL`` (with :func:`raw_soft_evidence` for the real ones, fast back-end).
+
+    :param margins: the margins of :data:`CONFIGS` to run (the raw soft ``u_RL`` do not depend on it: the soft stage
+        uses ``W(0)``)
     """
     rng = np.random.default_rng(seed + 2)
     percentiles = rng.uniform(0.0, 1.0, len(problems))
     results: dict[str, Any] = {}
     for rows in row_sets:
-        for margin, gain in CONFIGS:
+        for margin, gain in (config for config in CONFIGS if config[0] in margins):
             key = f"{rows}/{margin}/gain{gain:g}"
             filters = {b: SafetyFilter(constraints=rows, margin_gain=gain, backend=b) for b in BACKENDS}
             counts: Counter = Counter()
@@ -234,6 +260,36 @@ def fuzz(problems: list[tuple[Scene, np.ndarray, str]], seed: int = 0, row_sets:
     return results
 
 
+def closed_loop(episodes: int, seed: int, tasks: tuple[str, ...], model_path: str) -> dict[str, Any]:
+    """
+    Per task, the filter calls of ``episodes`` closed-loop episodes (the model of ``model_path`` behind the filter in
+    mode ``usdc``, default rows, 10 Hz; episode ``i`` reset with seed ``seed + i``): their stages and executed labels,
+    and the raw soft ``u_RL`` (stage ``soft``, not intervened: ``u_RL`` executed as it is although it breaks a row).
+    """
+    model = load_model(model_path, "usdc")
+    results: dict[str, Any] = {}
+    for task in tasks:
+        env = make_test_env(task, "usdc", model)
+        counts: Counter = Counter()
+        start = time.perf_counter()
+        for episode in range(episodes):
+            obs, _ = env.reset(seed=seed + episode)
+            done = False
+            while not done:
+                obs, _, terminated, truncated, info = env.step(model.predict(obs, deterministic=True)[0])
+                done = terminated or truncated
+                safety = info["safety"]
+                counts["calls"] += 1
+                counts[f"stage:{safety['stage']}"] += 1
+                counts[f"executed:{safety['executed']}"] += 1
+                counts["raw_soft"] += safety["stage"] == "soft" and not safety["intervened"]
+        env.close()
+        results[task] = {"counts": dict(counts), "raw_soft_share": counts["raw_soft"] / max(counts["calls"], 1)}
+        print(f"{task}: {counts['raw_soft']} raw soft u_RL in {counts['calls']} filter calls; {dict(counts)}; "
+              f"{time.perf_counter() - start:.0f} s", flush=True)  # fmt: skip
+    return results
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--real", type=int, default=6000, help="environment steps to collect (2 problems each)")
@@ -241,13 +297,25 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=None, help="JSON file for the results")
     parser.add_argument("--rows", nargs="+", choices=ROW_SETS, default=list(ROW_SETS), help="row sets to fuzz")
+    parser.add_argument(
+        "--margins", nargs="+", choices=("direct", "usdc"), default=["direct", "usdc"], help="margins of CONFIGS to run"
+    )
+    parser.add_argument("--closed-loop", type=int, default=0, help="episodes per task of the closed-loop count instead")
+    parser.add_argument("--tasks", nargs="+", choices=TASKS, default=["left", "straight"], help="closed-loop tasks")
+    parser.add_argument("--model", default="sb3_usdc/data/usdc_intersection.zip", help="closed-loop model")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    if args.closed_loop > 0:
+        results = closed_loop(args.closed_loop, args.seed, tuple(args.tasks), args.model)
+        if args.out is not None:
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.write_text(json.dumps({"args": vars(args) | {"out": str(args.out)}, "results": results}, indent=1))
+        return
     start = time.perf_counter()
     problems = [(s, u, "real") for s, u, _ in real_problems(args.real, args.seed)]
     problems += [(s, u, "synthetic") for s, u in synthetic_problems(args.synthetic, args.seed)]
     print(f"{len(problems)} problems collected in {time.perf_counter() - start:.0f} s", flush=True)
-    results = fuzz(problems, args.seed, tuple(args.rows))
+    results = fuzz(problems, args.seed, tuple(args.rows), tuple(args.margins))
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         summary = {"args": vars(args) | {"out": str(args.out)}, "n_problems": len(problems), "results": results}
