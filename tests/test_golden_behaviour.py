@@ -41,8 +41,8 @@ EPISODE_DIGESTS = {
 }
 # torch CPU kernel capability -> case -> digest
 TRAINING_DIGESTS = {
-    "AVX2": {"usdc-attention-filter": "2b6db689bb58dd8a", "dsac-mlp": "28e93efb2fe9777f"},
-    "AVX512": {"usdc-attention-filter": "463415dc74b15ff0", "dsac-mlp": "28e93efb2fe9777f"},
+    "AVX2": {"usdc-attention-filter": "35921936c2488768", "dsac-mlp": "28e93efb2fe9777f"},
+    "AVX512": {"usdc-attention-filter": "2182fe2caf0ec2fd", "dsac-mlp": "28e93efb2fe9777f"},
 }
 TRAINING_CASES = ("usdc-attention-filter", "dsac-mlp")
 
