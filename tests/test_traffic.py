@@ -8,7 +8,7 @@ from highway_env.vehicle.objects import Obstacle
 from sb3_usdc.envs import ENV_ID, register_envs
 from sb3_usdc.envs.drivers import LaneFollower, RuleBasedExpert
 from sb3_usdc.envs.junction import JunctionMap
-from sb3_usdc.envs.perception import YawTracker, clears_path, curvature, route_candidates
+from sb3_usdc.envs.perception import YAW_RATE_TOLERANCE, YawTracker, clears_path, curvature, route_candidates
 from sb3_usdc.envs.road import make_network, route_for
 from sb3_usdc.envs.traffic import JunctionIDMVehicle, foe_occupancy, idm_acceleration, zone_conflict
 
@@ -298,6 +298,44 @@ def test_route_candidates_inside_the_box_follow_the_yaw_rate(junction):
     assert tracker.update(0.0, [car]) == {}
     car.heading += 0.05
     assert tracker.update(0.1, [car]) == {id(car): pytest.approx(0.5)}
+    assert tracker.interval == pytest.approx(0.1)  # the rate is the mean over the last 0.1 s
+
+
+def test_a_car_starting_its_turn_at_the_fork_may_still_be_turning(junction):
+    """Yardstick seed 10188 (straight task, 5 Hz): a car 0.2 m into the box of arm 1's inner lane starts its left turn;
+    where the two connectors still coincide the map puts it on the straight one, and its heading has turned only a
+    little in the last 0.2 s (the tracked rate is the mean over that time). Compared with the curve's rate where it is
+    now the left turn was ruled out, the car taken for going straight, and the expert drove into its path. Over the
+    arc it drove in those 0.2 s the route's rate goes from 0 to the curve's: it may still be turning. A car driving
+    straight on 2.5 m into the box (within reach of the left turn's line and heading) is not turning left."""
+    left, straight = tuple(route_for(1, "left", 0)), tuple(route_for(1, "straight", 0))
+    path = junction.paths[left]
+
+    class Car:
+        lane_index, speed = straight[1], 7.7
+
+        def __init__(self, arc: float, heading_path) -> None:
+            tangent = heading_path.tangent_at(np.array([arc]))[0]
+            self.position = heading_path.point_at(np.array([arc]))[0]
+            self.heading = float(np.arctan2(tangent[1], tangent[0]))
+
+    turning = Car(path.box_entry + 0.2, path)
+    curve = turning.speed * curvature(path, path.box_entry + 0.2)
+    rates = {id(turning): 0.45 * curve}  # it has started to turn, its heading lags the curve
+    assert abs(rates[id(turning)] - curve) > YAW_RATE_TOLERANCE  # the old test (the rate at its arc) fails
+    routes = {p.route for p, _ in route_candidates(junction, [turning], rates, interval=0.2)[0]}
+    assert routes == {left, straight}
+    going_straight = Car(path.box_entry + 2.5, junction.paths[straight])
+    assert {p.route for p, _ in route_candidates(junction, [going_straight])[0]} == {left, straight}
+    rates = {id(going_straight): 0.0}
+    assert {p.route for p, _ in route_candidates(junction, [going_straight], rates, interval=0.2)[0]} == {straight}
+
+
+def test_the_expert_lets_a_car_starting_its_left_turn_pass():
+    """The episode of the test above: the expert at 5 Hz waits for the turning car instead of driving into it."""
+    env = make_env(task="straight", policy_frequency=5)
+    info = run(env, RuleBasedExpert(env), seed=10188)
+    assert not info["crashed"]
 
 
 def test_a_car_crossing_in_front_that_will_be_gone_is_no_obstacle():

@@ -268,7 +268,7 @@ class RuleBasedExpert(ScriptedDriver):
 
         :return: per vehicle, its candidate routes and the arc length of its centre on them
         """
-        return route_candidates(self.base.junction, others, self.tracker.rates)
+        return route_candidates(self.base.junction, others, self.tracker.rates, self.tracker.interval)
 
     def conflicts(self, arc: float, speed: float, others: list) -> list[tuple[float, float, float, float, bool]]:
         """

@@ -5,7 +5,8 @@ positions, velocities, headings, the lanes they are on and, from one control ste
 * :func:`route_candidates`: the routes a vehicle may be driving: those its lane allows and, inside the box, those
   whose centre line passes within :data:`ROUTE_MATCH_DISTANCE` of it with a heading within
   :data:`ROUTE_MATCH_HEADING` of its own and, once its yaw rate is tracked (:class:`YawTracker`), a curvature that
-  matches it (a car that turns is not going straight on).
+  matches it (a car that turns is not going straight on) somewhere along the arc it drove since it was last tracked:
+  the tracked rate is the mean over that arc, so a car that is only starting to turn still matches its turn.
 * :func:`clears_path`: which of the vehicles on the ego's path ahead are crossing it and will have left it before the
   ego can get there (a driver does not brake for them).
 
@@ -43,20 +44,23 @@ class YawTracker:
 
     def __init__(self) -> None:
         self.rates: dict[int, float] = {}
+        self.interval = 0.0
         self._seen: dict[int, tuple[float, float]] = {}
 
     def update(self, time: float, vehicles: list) -> dict[int, float]:
         """
         Track ``vehicles`` at ``time`` (s; 0 starts a new episode).
 
-        :return: yaw rate (rad/s) by ``id`` of every vehicle also seen at most 0.5 s before
+        :return: yaw rate (rad/s) by ``id`` of every vehicle also seen at most 0.5 s before, the mean over the time
+            since then (:attr:`interval`, s; 0 where none was)
         """
         previous = {} if time == 0 else self._seen
-        self.rates = {}
+        self.rates, self.interval = {}, 0.0
         for vehicle in vehicles:
             seen = previous.get(id(vehicle))
             if seen is not None and 0.0 < time - seen[0] <= 0.5:
-                self.rates[id(vehicle)] = float(utils.wrap_to_pi(vehicle.heading - seen[1])) / (time - seen[0])
+                self.interval = time - seen[0]
+                self.rates[id(vehicle)] = float(utils.wrap_to_pi(vehicle.heading - seen[1])) / self.interval
         self._seen = {id(vehicle): (time, float(vehicle.heading)) for vehicle in vehicles}
         return self.rates
 
@@ -69,7 +73,7 @@ def curvature(path: RoutePath, arc: float) -> float:
 
 
 def route_candidates(
-    junction: JunctionMap, vehicles: list, yaw_rates: dict[int, float] | None = None
+    junction: JunctionMap, vehicles: list, yaw_rates: dict[int, float] | None = None, interval: float = 0.0
 ) -> list[list[tuple[RoutePath, float]]]:
     """
     The routes each vehicle may be driving (module docstring), with the arc length of its centre along each (one
@@ -78,6 +82,8 @@ def route_candidates(
     :param junction: the junction map
     :param vehicles: the vehicles
     :param yaw_rates: tracked yaw rates by ``id`` (:class:`YawTracker`); None or missing: not used
+    :param interval: the time the yaw rates are the mean over (s, :attr:`YawTracker.interval`); 0: they are the
+        current ones
     :return: per vehicle, its candidate routes and the arc length of its centre on them
     """
     yaw_rates = yaw_rates or {}
@@ -95,8 +101,11 @@ def route_candidates(
                 tangent = path.tangent_at(arcs[row, k : k + 1])[0]
                 if abs(utils.wrap_to_pi(np.arctan2(tangent[1], tangent[0]) - vehicle.heading)) >= ROUTE_MATCH_HEADING:
                     continue
-                turn = max(float(vehicle.speed), 0.0) * curvature(path, arc)
-                if yaw_rate is None or abs(yaw_rate - turn) < YAW_RATE_TOLERANCE:
+                # the yaw rate it would have had following the route over the arc it drove in the interval: the
+                # route's turn rates at both ends of that arc (the curvatures are ramps and arcs, 2 m smoothed)
+                speed = max(float(vehicle.speed), 0.0)
+                turns = [speed * curvature(path, arc - speed * interval), speed * curvature(path, arc)]
+                if yaw_rate is None or min(turns) - YAW_RATE_TOLERANCE < yaw_rate < max(turns) + YAW_RATE_TOLERANCE:
                     keys.append(key)
         candidates.append([(junction.paths[key], float(arcs[junction.index[key], k])) for key in dict.fromkeys(keys)])
     return candidates
