@@ -44,12 +44,14 @@ def test_live_estimator_is_one_object(model):
 
 
 def test_memo_gives_the_numbers_of_a_fresh_evaluation(model):
+    model.observation_space.seed(1)
     estimator, obs = model.uncertainty_estimator(), model.observation_space.sample()
     actions = np.float32([[0.3, -0.2], [-1.0, 0.5]])
     for action in [actions[0], actions[1], actions[0]]:  # the third one is a memo hit
         _same(estimator.evaluate(obs, action[None]), _fresh(model).evaluate(obs, action[None]))
     batch = estimator.evaluate(obs, actions)  # K = 2: no memo, one batched pass
-    np.testing.assert_allclose(batch.cvar[1], _fresh(model).evaluate(obs, actions[1:]).cvar[0], rtol=1e-6)
+    # float32 kernels may round a batch of 2 and a batch of 1 differently (seen: 1e-7 on a CVaR of 0.012, AVX512)
+    np.testing.assert_allclose(batch.cvar[1], _fresh(model).evaluate(obs, actions[1:]).cvar[0], rtol=1e-6, atol=1e-6)
 
 
 def test_memo_is_forgotten_when_the_critic_changes(model):
