@@ -174,6 +174,12 @@ def row_vehicles(env) -> set[int]:
     return {id(near[i // 3]) for i in circles}
 
 
+def held_steps(steps: list[tuple[str, float, float, float]]) -> list[bool]:
+    """Per step of :func:`frozen_cause`'s ``steps``: the filter held the ego (executed its own action with an acceleration
+    :data:`HOLD_MARGIN` or more below ``u_RL``'s)."""
+    return [label.startswith("cbf") and executed < rl - HOLD_MARGIN for label, rl, executed, _ in steps]
+
+
 def frozen_cause(arc_from_stop_line: float, length: float, steps: list[tuple[str, float, float, float]]) -> str:
     """
     Cause of a frozen episode (the time ran out): who kept the ego waiting, and where it was at the end.
@@ -187,7 +193,7 @@ def frozen_cause(arc_from_stop_line: float, length: float, steps: list[tuple[str
         or held), ``"model waits"`` otherwise; then ``| before the box`` (the front not past the stop line at the end),
         ``| in the box``, or ``| late`` (still driving at :data:`LATE_SPEED` or faster at the end)
     """
-    held = [label.startswith("cbf") and executed < rl - HOLD_MARGIN for label, rl, executed, _ in steps]
+    held = held_steps(steps)
     waiting = [h or speed < SLOW_SPEED for h, (_, _, _, speed) in zip(held, steps, strict=True)]
     who = "filter holds" if any(waiting) and 2 * sum(held) >= sum(waiting) else "model waits"
     if steps and steps[-1][3] >= LATE_SPEED:
@@ -278,6 +284,8 @@ def census(
                     actions.append(("rl", throttle, throttle, speed))
             outcome = "success" if info["arrived"] else ("collision" if info["crashed"] else "frozen")
             counts[outcome] += 1
+            if outcome == "success":
+                continue
             path = base.junction.paths[base.vehicle.route_key]
             arc = float(path.project(base.vehicle.position[None])[0][0] - path.box_entry)
             if outcome == "frozen":
@@ -290,13 +298,10 @@ def census(
                         "cause": cause,
                         "ego_speed": round(float(base.vehicle.speed), 2),
                         "ego_arc_from_stop_line": round(arc, 1),
-                        "held_s": round(
-                            sum(lab.startswith("cbf") and ex < rl - HOLD_MARGIN for lab, rl, ex, _ in actions) / window, 1
-                        ),
+                        "held_s": round(sum(held_steps(actions)) / window, 1),
                         "slow_s": round(sum(speed < SLOW_SPEED for *_, speed in actions) / window, 1),
                     }
                 )
-            if outcome != "collision":
                 continue
             cause, other = collision_cause(base, info)
             causes[cause] += 1

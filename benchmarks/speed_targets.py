@@ -63,17 +63,25 @@ def submodule(package: ModuleType, name: str) -> ModuleType:
     return importlib.import_module(f"{package.__name__}.{name}")
 
 
+#: the keyword arguments of every timed model
+COMMON = dict(batch_size=BATCH, learning_starts=0, buffer_size=20_000, seed=0, device="cpu")
+#: the anchor of the gradient-step targets
+SAC_MLP = "SAC MlpPolicy [256, 256]"
+
+
+def sac_mlp() -> dict[str, object]:
+    """The anchor model, under its name :data:`SAC_MLP`."""
+    return {SAC_MLP: SAC("MlpPolicy", gym.make("Pendulum-v1"), policy_kwargs=NET, **COMMON)}
+
+
 def gradient_models(packages: dict[str, ModuleType]) -> dict[str, object]:
     """The models of the gradient-step targets."""
-    common = dict(batch_size=BATCH, learning_starts=0, buffer_size=20_000, seed=0, device="cpu")
-    models: dict[str, object] = {
-        "SAC MlpPolicy [256, 256]": SAC("MlpPolicy", gym.make("Pendulum-v1"), policy_kwargs=NET, **common)
-    }
+    models = sac_mlp()
     for code, package in packages.items():
         models[f"{code}: USDC MlpPolicy [256, 256]"] = package.USDC(
-            "MlpPolicy", gym.make("Pendulum-v1"), policy_kwargs=NET, **common
+            "MlpPolicy", gym.make("Pendulum-v1"), policy_kwargs=NET, **COMMON
         )
-        models[f"{code}: USDC AttentionPolicy"] = package.USDC("AttentionPolicy", LayoutEnv(), **common)
+        models[f"{code}: USDC AttentionPolicy"] = package.USDC("AttentionPolicy", LayoutEnv(), **COMMON)
     return models
 
 
@@ -100,10 +108,7 @@ def lever_steps(rounds: int, updates: int) -> dict[str, float]:
     from sb3_usdc.common.attention import IntersectionAttentionExtractor
     from sb3_usdc.common.policies import AttentionQuantileEnsemblePolicy
 
-    common = dict(batch_size=BATCH, learning_starts=0, buffer_size=20_000, seed=0, device="cpu")
-    models: dict[str, object] = {
-        "SAC MlpPolicy [256, 256]": SAC("MlpPolicy", gym.make("Pendulum-v1"), policy_kwargs=NET, **common)
-    }
+    models = sac_mlp()
     compact = AttentionQuantileEnsemblePolicy.compact_kwargs
     for name, (algorithm, policy_kwargs, kwargs) in LEVERS.items():
         if algorithm == "SAC":
@@ -112,9 +117,9 @@ def lever_steps(rounds: int, updates: int) -> dict[str, float]:
                 features_extractor_class=IntersectionAttentionExtractor,
                 features_extractor_kwargs=compact["features_extractor_kwargs"],
             )
-            models[name] = SAC("MlpPolicy", LayoutEnv(), policy_kwargs=policy_kwargs, **common)
+            models[name] = SAC("MlpPolicy", LayoutEnv(), policy_kwargs=policy_kwargs, **COMMON)
         else:
-            models[name] = sb3_usdc.USDC("AttentionPolicy", LayoutEnv(), policy_kwargs=policy_kwargs, **kwargs, **common)
+            models[name] = sb3_usdc.USDC("AttentionPolicy", LayoutEnv(), policy_kwargs=policy_kwargs, **kwargs, **COMMON)
     return timed_steps(models, rounds, updates)
 
 
@@ -194,6 +199,12 @@ def learn_rates(packages: dict[str, ModuleType], rounds: int, warmup: int, steps
     }
 
 
+def print_ratios(ms: dict[str, float]) -> None:
+    """One Markdown row per model: ms per gradient step and its ratio to :data:`SAC_MLP`."""
+    for name, value in ms.items():
+        print(f"| {name} | {value:.1f} ms | {value / ms[SAC_MLP]:.2f}x SAC |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--before", type=Path, help="a checkout whose sb3_usdc package is timed beside this one")
@@ -210,14 +221,9 @@ def main() -> None:
     print(f"torch {th.__version__}; load average {os.getloadavg()[0]:.2f} at the start")
     if "grad" in args.parts:
         ms = gradient_steps(packages, args.rounds, args.updates)
-        sac = ms["SAC MlpPolicy [256, 256]"]
-        for name, value in ms.items():
-            print(f"| {name} | {value:.1f} ms | {value / sac:.2f}x SAC |")
+        print_ratios(ms)
     if "levers" in args.parts:
-        ms = lever_steps(args.rounds, args.updates)
-        sac = ms["SAC MlpPolicy [256, 256]"]
-        for name, value in ms.items():
-            print(f"| {name} | {value:.1f} ms | {value / sac:.2f}x SAC |")
+        print_ratios(lever_steps(args.rounds, args.updates))
     if "learn" in args.parts:
         for name, result in learn_rates(packages, args.learn_rounds, args.warmup, args.learn_steps).items():
             print(f"| {name} | {' | '.join(f'{key} {value:.2f}' for key, value in result.items())} |")
