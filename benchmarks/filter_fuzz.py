@@ -21,14 +21,15 @@ it is although it breaks a row (``soft``, not intervened, not meeting the rows) 
 the rows it breaks.
 
 With ``--closed-loop N`` it counts instead, among all filter calls of ``N`` closed-loop episodes per task (the
-shipped model behind the filter in mode ``usdc``, 10 Hz, episode ``i`` reset with seed ``--seed + i`` as in the
-collision census), the stages and the raw soft ``u_RL`` (:func:`closed_loop`).
+shipped model behind the filter, 10 Hz, episode ``i`` reset with seed ``--seed + i`` as in the collision census;
+for each of ``--rows`` and ``--modes``, default ``usdc``), the stages, the outcomes and the raw soft ``u_RL``
+(:func:`closed_loop`).
 
 Usage (one core, ~5 minutes on the shared 2-core machine: 48 s to collect 14,000 problems, 27-66 s per
 configuration; ``benchmarks/RESULTS.md``, "Safety-filter fuzz")::
 
     OMP_NUM_THREADS=1 python -m benchmarks.filter_fuzz --real 6000 --synthetic 2000 --out benchmarks/results/filter_fuzz.json
-    OMP_NUM_THREADS=1 python -m benchmarks.filter_fuzz --closed-loop 50 --seed 20000 --tasks left straight --out X.json
+    OMP_NUM_THREADS=1 python -m benchmarks.filter_fuzz --closed-loop 50 --seed 20000 --rows path --out X.json
 """
 
 from __future__ import annotations
@@ -260,33 +261,52 @@ def fuzz(
     return results
 
 
-def closed_loop(episodes: int, seed: int, tasks: tuple[str, ...], model_path: str) -> dict[str, Any]:
+def closed_loop(
+    episodes: int,
+    seed: int,
+    tasks: tuple[str, ...],
+    model_path: str,
+    rows: tuple[str, ...] = ("path",),
+    modes: tuple[str, ...] = ("usdc",),
+) -> dict[str, Any]:
     """
-    Per task, the filter calls of ``episodes`` closed-loop episodes (the model of ``model_path`` behind the filter in
-    mode ``usdc``, default rows, 10 Hz; episode ``i`` reset with seed ``seed + i``): their stages and executed labels,
-    and the raw soft ``u_RL`` (stage ``soft``, not intervened: ``u_RL`` executed as it is although it breaks a row).
+    Per row set, mode and task, the filter calls of ``episodes`` closed-loop episodes (the model of ``model_path``
+    behind the filter, 10 Hz; episode ``i`` reset with seed ``seed + i``): their stages and executed labels, the
+    episode outcomes, and the raw soft ``u_RL`` (stage ``soft``, not intervened: ``u_RL`` executed as it is although
+    it breaks a row).
+
+    :param rows: the filter's ``constraints`` to run ("path", the default, and/or "paper")
+    :param modes: the filter's modes to run ("usdc" and/or "direct")
     """
+    from sb3_usdc.safety import HOCBFSafetyFilter, attach_model
+
     model = load_model(model_path, "usdc")
     results: dict[str, Any] = {}
-    for task in tasks:
-        env = make_test_env(task, "usdc", model)
-        counts: Counter = Counter()
-        start = time.perf_counter()
-        for episode in range(episodes):
-            obs, _ = env.reset(seed=seed + episode)
-            done = False
-            while not done:
-                obs, _, terminated, truncated, info = env.step(model.predict(obs, deterministic=True)[0])
-                done = terminated or truncated
-                safety = info["safety"]
-                counts["calls"] += 1
-                counts[f"stage:{safety['stage']}"] += 1
-                counts[f"executed:{safety['executed']}"] += 1
-                counts["raw_soft"] += safety["stage"] == "soft" and not safety["intervened"]
-        env.close()
-        results[task] = {"counts": dict(counts), "raw_soft_share": counts["raw_soft"] / max(counts["calls"], 1)}
-        print(f"{task}: {counts['raw_soft']} raw soft u_RL in {counts['calls']} filter calls; {dict(counts)}; "
-              f"{time.perf_counter() - start:.0f} s", flush=True)  # fmt: skip
+    for constraints in rows:
+        for mode in modes:
+            for task in tasks:
+                env = HOCBFSafetyFilter(make_test_env(task, "off", model), mode=mode, constraints=constraints)
+                if mode == "usdc":
+                    attach_model(env, model)
+                counts: Counter = Counter()
+                start = time.perf_counter()
+                for episode in range(episodes):
+                    obs, _ = env.reset(seed=seed + episode)
+                    done = False
+                    while not done:
+                        obs, _, terminated, truncated, info = env.step(model.predict(obs, deterministic=True)[0])
+                        done = terminated or truncated
+                        safety = info["safety"]
+                        counts["calls"] += 1
+                        counts[f"stage:{safety['stage']}"] += 1
+                        counts[f"executed:{safety['executed']}"] += 1
+                        counts["raw_soft"] += safety["stage"] == "soft" and not safety["intervened"]
+                    counts[f"outcome:{'collision' if info['crashed'] else 'success' if info['arrived'] else 'frozen'}"] += 1
+                env.close()
+                key = f"{constraints}/{mode}/{task}"
+                results[key] = {"counts": dict(counts), "raw_soft_share": counts["raw_soft"] / max(counts["calls"], 1)}
+                print(f"{key}: {counts['raw_soft']} raw soft u_RL in {counts['calls']} filter calls; {dict(counts)}; "
+                      f"{time.perf_counter() - start:.0f} s", flush=True)  # fmt: skip
     return results
 
 
@@ -303,10 +323,11 @@ def main() -> None:
     parser.add_argument("--closed-loop", type=int, default=0, help="episodes per task of the closed-loop count instead")
     parser.add_argument("--tasks", nargs="+", choices=TASKS, default=["left", "straight"], help="closed-loop tasks")
     parser.add_argument("--model", default="sb3_usdc/data/usdc_intersection.zip", help="closed-loop model")
+    parser.add_argument("--modes", nargs="+", choices=("usdc", "direct"), default=["usdc"], help="closed-loop filter modes")
     args = parser.parse_args()
     torch.set_num_threads(1)
     if args.closed_loop > 0:
-        results = closed_loop(args.closed_loop, args.seed, tuple(args.tasks), args.model)
+        results = closed_loop(args.closed_loop, args.seed, tuple(args.tasks), args.model, tuple(args.rows), tuple(args.modes))
         if args.out is not None:
             args.out.parent.mkdir(parents=True, exist_ok=True)
             args.out.write_text(json.dumps({"args": vars(args) | {"out": str(args.out)}, "results": results}, indent=1))
