@@ -21,6 +21,9 @@ Conventions (SI units, world frame, angles in radians):
 * ``path_points`` (optional) is the centre line of the ego's route as a polyline, and ``path_box_entry`` the arc
   length along it (from its first point) of the junction box entry (the stop line); the path rows of the filter
   (``constraints="path"``) measure distances along it. Without a path they use the straight line along the heading.
+  ``path_first_conflict`` (optional) is the arc length where the route's first conflict zone with another route
+  begins (the junction map's), where the path rows with ``PathRows(wait_point="conflict")`` wait for a conflict
+  further on.
 * ``obstacle_predictions`` (optional) are predicted obstacle circle centres at ``prediction_times`` (s from now,
   the first 0), e.g. along the lane a vehicle is on; the path rows predict at constant velocity without them. One
   trajectory per obstacle circle, or several (one per manoeuvre a vehicle may make: straight on or turning), with
@@ -61,6 +64,8 @@ class Scene:
     :param dt: duration of one control step (s)
     :param path_points: the ego route's centre line, shape (P, 2) with P = 0 (none) or P >= 2
     :param path_box_entry: arc length of the box entry along ``path_points`` (m), None: no box
+    :param path_first_conflict: arc length along ``path_points`` where the route's first conflict zone with another
+        route begins (m), None: not known (the path rows then wait at the box entry)
     :param prediction_times: times of ``obstacle_predictions`` (s, increasing from 0), shape (T,) (T = 0: none)
     :param obstacle_predictions: predicted centre trajectories of the obstacle circles, shape (T, M, 2): one per circle
         (M = K) without ``prediction_owners``
@@ -84,6 +89,7 @@ class Scene:
     dt: float = 0.2
     path_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     path_box_entry: float | None = None
+    path_first_conflict: float | None = None
     prediction_times: np.ndarray = field(default_factory=lambda: np.zeros(0))
     obstacle_predictions: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 2)))
     prediction_owners: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
@@ -139,8 +145,10 @@ class Scene:
                 "Scene.prediction_owners must come with obstacle_predictions and name every obstacle circle "
                 f"(indices 0 to {len(self.obstacle_centers) - 1}), got {owners}"
             )
-        if self.path_box_entry is not None and not abs(self.path_box_entry) <= MAX_MAGNITUDE:
-            raise ValueError(f"Scene.path_box_entry must be None or within +-{MAX_MAGNITUDE:g}, got {self.path_box_entry}")
+        for name in ("path_box_entry", "path_first_conflict"):
+            value = getattr(self, name)
+            if value is not None and not abs(value) <= MAX_MAGNITUDE:
+                raise ValueError(f"Scene.{name} must be None or within +-{MAX_MAGNITUDE:g}, got {value}")
         n_obstacles = len(self.obstacle_centers)
         if len(self.obstacle_radii) != n_obstacles or len(self.obstacle_velocities) != n_obstacles:
             raise ValueError(

@@ -84,6 +84,38 @@ def test_conflict_in_the_box_stops_the_ego_before_the_box_and_a_committed_ego_ke
     assert len(settings(committed).h) == 0
 
 
+def test_wait_point_conflict_waits_before_the_first_conflict_zone_instead_of_the_box():
+    # box entry 20 m ahead, the route's first conflict zone 24 m ahead, the crossing car's conflict at 30 m:
+    # wait_point="conflict" stops the front circle r_ego + buffer before the first conflict zone, 4 m further
+    base = scene()
+    front = base.ego_circle_offsets.max()
+    at_conflict = PathRows(wait_point="conflict")
+    rows = at_conflict(scene((crossing(3.0),), path_first_conflict=74.0))
+    expected = 24.0 - front - base.ego_radius - at_conflict.buffer - 64.0 / (2.0 * at_conflict.braking)
+    np.testing.assert_allclose(rows.h, expected)
+    # the default waits at the box entry, and so does "conflict" where the scene has no first conflict zone
+    box = 20.0 - front - base.ego_radius - at_conflict.buffer - 64.0 / (2.0 * at_conflict.braking)
+    np.testing.assert_allclose(PathRows()(scene((crossing(3.0),), path_first_conflict=74.0)).h, box)
+    np.testing.assert_allclose(at_conflict(scene((crossing(3.0),))).h, box)
+    with pytest.raises(ValueError, match="wait_point"):
+        PathRows(wait_point="stop line")
+    with pytest.raises(ValueError, match="path_first_conflict"):
+        scene(path_first_conflict=float("inf"))
+
+
+def test_first_conflict_of_each_route_is_its_nearest_conflict_zone():
+    import gymnasium as gym
+
+    from sb3_usdc.envs import ENV_ID, register_envs
+
+    register_envs()
+    junction = gym.make(ENV_ID).unwrapped.junction
+    for key, path in junction.paths.items():
+        starts = [zone[0] for (route, _), zone in junction.zones.items() if route == key]
+        assert path.first_conflict == min(starts, default=path.box_exit)
+        assert path.box_entry <= path.first_conflict <= path.box_exit
+
+
 STOPPED_AHEAD = dict(vehicles=((25.0, 0.0, 0.0, 0.0),), dt=0.1, max_steps=80)
 
 

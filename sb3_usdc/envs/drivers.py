@@ -235,7 +235,6 @@ class RuleBasedExpert(ScriptedDriver):
         self.wait_clearance = wait_clearance
         self.timing_steps, self.timing_horizon = timing_steps, timing_horizon
         self.yielding = False
-        self._wait_fronts: dict = {}
         self.tracker = YawTracker()
 
     def _others(self) -> list:
@@ -255,11 +254,7 @@ class RuleBasedExpert(ScriptedDriver):
         stop = path.box_entry - STOP_LINE_GAP
         if self.wait_clearance is None:
             return stop
-        if path.route not in self._wait_fronts:
-            zones = self.base.junction.zones
-            starts = [zone[0] for (route, _), zone in zones.items() if route == path.route]
-            self._wait_fronts[path.route] = max(min(starts, default=path.box_exit) - self.wait_clearance, stop)
-        return self._wait_fronts[path.route]
+        return max(path.first_conflict - self.wait_clearance, stop)
 
     def possible_routes(self, others: list) -> list[list[tuple[RoutePath, float]]]:
         """

@@ -56,6 +56,9 @@ class RoutePath(Polyline):
         self.box_entry = float(lengths[0])
         self.box_exit = float(lengths[0] + lengths[1])
         self.priority = int(network.get_lane(route[1]).priority)
+        self.first_conflict = self.box_exit
+        """Arc length where the route's first conflict zone with another route begins (m; set by :class:`JunctionMap`,
+        the box exit for a route without any)."""
 
 
 class ReferenceLine(Polyline):
@@ -109,6 +112,7 @@ class JunctionMap:
                 )
                 if inside.any():
                     self.zones[key_a, key_b] = (float(arcs[inside].min()), float(arcs[inside].max()))
+                    path_a.first_conflict = min(path_a.first_conflict, self.zones[key_a, key_b][0])
         self.keys = list(self.paths)
         self.index = {key: p for p, key in enumerate(self.keys)}
         self._all_paths = PolylineSet(list(self.paths.values()))

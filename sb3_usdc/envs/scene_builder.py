@@ -30,8 +30,8 @@ def build_scene(
     ``perception_distance``, with the velocity over ground of each circle centre. Boundary points: for every kerb
     element (8 straight kerbs, 4 corner arcs) its closest point to each ego circle centre, kept when within
     ``boundary_radius`` (``measurements.boundary``). Path: the centre line of the ego's route
-    (:class:`~sb3_usdc.envs.junction.RoutePath`) and the arc length of its box entry (stop line), for the filter's path
-    rows. Predictions at :data:`PREDICTION_TIMES`, at each vehicle's current speed along the routes its lane allows
+    (:class:`~sb3_usdc.envs.junction.RoutePath`), the arc lengths of its box entry (stop line) and of its first
+    conflict zone, for the filter's path rows. Predictions at :data:`PREDICTION_TIMES`, at each vehicle's current speed along the routes its lane allows
     (perception, not the vehicle's own route): before the box one trajectory per manoeuvre of its lane (straight on and
     a turn), in the box and after it the one route its lane is on (``prediction_owners`` names the circle of each
     trajectory).
@@ -76,6 +76,7 @@ def build_scene(
         dt=dt,
         path_points=path.points,
         path_box_entry=path.box_entry,
+        path_first_conflict=path.first_conflict,
         prediction_times=times,
         obstacle_predictions=predictions,
         prediction_owners=np.concatenate(owners) if owners else np.zeros(0, dtype=int),

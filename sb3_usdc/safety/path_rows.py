@@ -78,6 +78,9 @@ TOP_SPEED = 15.0
 """Top speed of the ego in the earliest-arrival time (m/s; the environment clips its speed there)."""
 
 
+WAIT_POINTS = ("box", "conflict")
+"""Where :class:`PathRows` has the ego wait for a conflict inside the box (``PathRows.wait_point``)."""
+
 @dataclass(frozen=True)
 class PathRows:
     """
@@ -108,6 +111,10 @@ class PathRows:
     :param clearing_gap: a clearing row has the ego's rear clear the conflict this long before the obstacle arrives (s)
     :param corridor_half_width: largest offset of an ego circle centre from the route's centre line (m) kept by the
         lane-corridor rows (:meth:`corridor_pairs`); None: no corridor rows
+    :param wait_point: where the ego waits for a conflict inside the box: ``"box"``, before the box entry (the stop
+        line, ``Scene.path_box_entry``), or ``"conflict"``, before the first conflict zone of its route
+        (``Scene.path_first_conflict``, where the rule-based expert waits: inside the box, clear of every other route,
+        with a shorter crossing); ``"box"`` where the scene has no first conflict
     :param road_decay: ``lambda`` of the paper's road rows in the ``"path"`` constraint set (``SafetyFilter.decay`` is
         the paper rows'): with 0.1 the half-plane kerb row allows a lateral approach of only ``0.1 h / (2 dt s)``
         (1.8 m/s 4 m from the kerb at 10 Hz) and blocked the steering back into the lane after the box
@@ -131,8 +138,11 @@ class PathRows:
     clearing_gap: float = 0.25
     corridor_half_width: float | None = 1.5
     road_decay: float = 0.5
+    wait_point: str = "box"
 
     def __post_init__(self) -> None:
+        if self.wait_point not in WAIT_POINTS:
+            raise ValueError(f"PathRows.wait_point must be one of {WAIT_POINTS}, got {self.wait_point!r}")
         if not (0.0 < self.decay <= 1.0 and 0.0 < self.road_decay <= 1.0):
             raise ValueError(f"PathRows.decay and road_decay must be in (0, 1], got {self.decay}, {self.road_decay}")
         positive = ("braking", "horizon", "time_step", "crossing_acceleration", "crossing_speed", "merge_headway")
@@ -285,9 +295,12 @@ class PathRows:
         # committed (cannot stop before the conflict even at full braking): keep moving
         to_conflict = s_in - front - reach
         h_conflict = to_conflict - self.buffer - stopping
-        if scene.path_box_entry is not None:
-            to_box = scene.path_box_entry - front - scene.ego_radius
-            before_box = (s_in > scene.path_box_entry) & (to_box >= full_stop)
+        wait_arc = scene.path_box_entry
+        if self.wait_point == "conflict" and scene.path_first_conflict is not None:
+            wait_arc = scene.path_first_conflict
+        if wait_arc is not None:
+            to_box = wait_arc - front - scene.ego_radius
+            before_box = (s_in > wait_arc) & (to_box >= full_stop)
             h_conflict = np.where(before_box, to_box - self.buffer - stopping, h_conflict)
         crossing = ~now & ~merging
         h = np.where(crossing, h_conflict, h_leader)
