@@ -31,10 +31,10 @@ def build_scene(
     element (8 straight kerbs, 4 corner arcs) its closest point to each ego circle centre, kept when within
     ``boundary_radius`` (``measurements.boundary``). Path: the centre line of the ego's route
     (:class:`~sb3_usdc.envs.junction.RoutePath`), the arc lengths of its box entry (stop line) and of its first
-    conflict zone, for the filter's path rows. Predictions at :data:`PREDICTION_TIMES`, at each vehicle's current speed along the routes its lane allows
-    (perception, not the vehicle's own route): before the box one trajectory per manoeuvre of its lane (straight on and
-    a turn), in the box and after it the one route its lane is on (``prediction_owners`` names the circle of each
-    trajectory).
+    conflict zone, for the filter's path rows. Predictions at :data:`PREDICTION_TIMES`, at each vehicle's current
+    speed along the routes its lane allows (perception, not the vehicle's own route): before the box one trajectory
+    per manoeuvre of its lane (straight on and a turn), in the box and after it the one route its lane is on
+    (``prediction_owners`` names the circle of each trajectory).
 
     :param ego: the ego vehicle (``route_key`` names its route)
     :param measurements: the measurements of the current state

@@ -81,6 +81,7 @@ TOP_SPEED = 15.0
 WAIT_POINTS = ("box", "conflict")
 """Where :class:`PathRows` has the ego wait for a conflict inside the box (``PathRows.wait_point``)."""
 
+
 @dataclass(frozen=True)
 class PathRows:
     """
