@@ -273,7 +273,8 @@ def closed_loop(
     Per row set, mode and task, the filter calls of ``episodes`` closed-loop episodes (the model of ``model_path``
     behind the filter, 10 Hz; episode ``i`` reset with seed ``seed + i``): their stages and executed labels, the
     episode outcomes, and the raw soft ``u_RL`` (stage ``soft``, not intervened: ``u_RL`` executed as it is although
-    it breaks a row).
+    it breaks a row), per class of the rows it breaks with the search for a better action (:func:`raw_soft_evidence`,
+    :func:`summarise_evidence`).
 
     :param rows: the filter's ``constraints`` to run ("path", the default, and/or "paper")
     :param modes: the filter's modes to run ("usdc" and/or "direct")
@@ -289,22 +290,31 @@ def closed_loop(
                 if mode == "usdc":
                     attach_model(env, model)
                 counts: Counter = Counter()
+                cases: list[dict[str, Any]] = []
                 start = time.perf_counter()
                 for episode in range(episodes):
                     obs, _ = env.reset(seed=seed + episode)
                     done = False
                     while not done:
-                        obs, _, terminated, truncated, info = env.step(model.predict(obs, deterministic=True)[0])
+                        action = model.predict(obs, deterministic=True)[0]
+                        scene = env.unwrapped.scene()
+                        obs, _, terminated, truncated, info = env.step(action)
                         done = terminated or truncated
                         safety = info["safety"]
                         counts["calls"] += 1
                         counts[f"stage:{safety['stage']}"] += 1
                         counts[f"executed:{safety['executed']}"] += 1
-                        counts["raw_soft"] += safety["stage"] == "soft" and not safety["intervened"]
+                        if safety["stage"] == "soft" and not safety["intervened"]:
+                            counts["raw_soft"] += 1
+                            u_rl = scene.to_physical(np.clip(action, -1.0, 1.0))
+                            flt = env.safety_filter
+                            classes = "+".join(violated_classes(flt, scene, u_rl, flt.margin(scene.dt, 0.0)))
+                            cases.append({"classes": classes, **raw_soft_evidence(flt, scene, u_rl), "task": task})
                     counts[f"outcome:{'collision' if info['crashed'] else 'success' if info['arrived'] else 'frozen'}"] += 1
                 env.close()
                 key = f"{constraints}/{mode}/{task}"
                 results[key] = {"counts": dict(counts), "raw_soft_share": counts["raw_soft"] / max(counts["calls"], 1)}
+                results[key]["raw_soft_classes"] = summarise_evidence(cases) if cases else {}
                 print(f"{key}: {counts['raw_soft']} raw soft u_RL in {counts['calls']} filter calls; {dict(counts)}; "
                       f"{time.perf_counter() - start:.0f} s", flush=True)  # fmt: skip
     return results
