@@ -103,17 +103,30 @@ def test_wait_point_conflict_waits_before_the_first_conflict_zone_instead_of_the
         scene(path_first_conflict=float("inf"))
 
 
-def test_first_conflict_of_each_route_is_its_nearest_conflict_zone():
+def test_first_conflict_of_each_route_is_its_nearest_conflict_zone_and_comes_earlier_off_the_centre_line():
     import gymnasium as gym
 
     from sb3_usdc.envs import ENV_ID, register_envs
+    from sb3_usdc.envs.road import route_for
+    from sb3_usdc.envs.scene_builder import first_conflict
 
     register_envs()
-    junction = gym.make(ENV_ID).unwrapped.junction
+    base = gym.make(ENV_ID, config={"task": "left"}).unwrapped
+    base.reset(seed=0)
+    junction = base.junction
     for key, path in junction.paths.items():
         starts = [zone[0] for (route, _), zone in junction.zones.items() if route == key]
-        assert path.first_conflict == min(starts, default=path.box_exit)
-        assert path.box_entry <= path.first_conflict <= path.box_exit
+        assert junction.first_conflict(key) == min(starts, default=path.box_exit)
+        assert path.box_entry <= junction.first_conflict(key) <= path.box_exit
+    # the ego's left turn: 3 m past the stop line on its centre line; a car cutting the corner 1.5 m to the left meets
+    # the routes turning into its own arm's exit lane earlier, and an offset is rounded away from the centre line
+    left = tuple(route_for(0, "left", 0))
+    entry = junction.paths[left].box_entry
+    assert junction.first_conflict(left) - entry == pytest.approx(3.0)
+    assert junction.first_conflict(left, 1.5) < junction.first_conflict(left)
+    assert junction.first_conflict(left, 1.4) == junction.first_conflict(left, 1.5)
+    # the scene's value is the front circle's (the ego on its centre line, heading along it)
+    assert base.scene().path_first_conflict == pytest.approx(first_conflict(junction, junction.paths[left], base.vehicle))
 
 
 STOPPED_AHEAD = dict(vehicles=((25.0, 0.0, 0.0, 0.0),), dt=0.1, max_steps=80)

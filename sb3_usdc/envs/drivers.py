@@ -254,7 +254,7 @@ class RuleBasedExpert(ScriptedDriver):
         stop = path.box_entry - STOP_LINE_GAP
         if self.wait_clearance is None:
             return stop
-        return max(path.first_conflict - self.wait_clearance, stop)
+        return max(self.base.junction.first_conflict(path.route) - self.wait_clearance, stop)
 
     def possible_routes(self, others: list) -> list[list[tuple[RoutePath, float]]]:
         """

@@ -24,6 +24,8 @@ CONFLICT_WIDTH = 3.5
 vehicle occupies a zone from its front's entry to its rear's exit."""
 EXIT_MARGIN = 0.0
 """Conflict zones end at most this far into the exit lane (m): beyond it, merged routes are plain car following."""
+OFFSET_STEP = 0.25
+"""Lateral offsets of :meth:`JunctionMap.first_conflict` are rounded to this (m)."""
 
 POLYLINE_STEP = 0.5
 """Sampling of the reference lines (m)."""
@@ -56,9 +58,6 @@ class RoutePath(Polyline):
         self.box_entry = float(lengths[0])
         self.box_exit = float(lengths[0] + lengths[1])
         self.priority = int(network.get_lane(route[1]).priority)
-        self.first_conflict = self.box_exit
-        """Arc length where the route's first conflict zone with another route begins (m; set by :class:`JunctionMap`,
-        the box exit for a route without any)."""
 
 
 class ReferenceLine(Polyline):
@@ -112,13 +111,45 @@ class JunctionMap:
                 )
                 if inside.any():
                     self.zones[key_a, key_b] = (float(arcs[inside].min()), float(arcs[inside].max()))
-                    path_a.first_conflict = min(path_a.first_conflict, self.zones[key_a, key_b][0])
         self.keys = list(self.paths)
         self.index = {key: p for p, key in enumerate(self.keys)}
         self._all_paths = PolylineSet(list(self.paths.values()))
         self.incoming: dict[LaneIndex, list[RouteKey]] = {}
         for key in self.paths:
             self.incoming.setdefault(key[0], []).append(key)
+        self._first_conflicts: dict[tuple[RouteKey, int], float] = {}
+
+    def first_conflict(self, route: RouteKey, offset: float = 0.0) -> float:
+        """
+        Arc length of ``route`` (m) where a point shifted ``offset`` sideways from its centre line (positive to the
+        left) first comes within :data:`CONFLICT_WIDTH` of another route's centre line inside the box: with ``offset``
+        0 the start of the route's first conflict zone (:attr:`zones`); the box exit where there is none. Offsets are
+        taken in steps of :data:`OFFSET_STEP` (cached), rounded away from the centre line (the earlier conflict).
+
+        :param route: a key of :attr:`paths`
+        :param offset: lateral offset from the route's centre line (m)
+        """
+        step = int(np.sign(offset) * np.ceil(abs(offset) / OFFSET_STEP - 1e-9))
+        key = (tuple(route), step)
+        if key not in self._first_conflicts:
+            path = self.paths[key[0]]
+            arcs = np.arange(path.box_entry, path.box_exit + EXIT_MARGIN, 0.5)
+            tangents = path.tangent_at(arcs)
+            samples = path.point_at(arcs) + step * OFFSET_STEP * np.stack([-tangents[:, 1], tangents[:, 0]], axis=-1)
+            first = path.box_exit
+            for other, other_path in self.paths.items():
+                if other[0] == key[0][0]:
+                    continue
+                arc_b, offset_b, _ = other_path.project(samples)
+                inside = (
+                    (np.abs(offset_b) < CONFLICT_WIDTH)
+                    & (arc_b >= other_path.box_entry)
+                    & (arc_b <= other_path.box_exit + EXIT_MARGIN)
+                )
+                if inside.any():
+                    first = min(first, float(arcs[inside].min()))
+            self._first_conflicts[key] = first
+        return self._first_conflicts[key]
 
     def project_all(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """

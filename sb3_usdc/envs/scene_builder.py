@@ -5,13 +5,29 @@ from __future__ import annotations
 import numpy as np
 from highway_env.vehicle.kinematics import Vehicle
 
-from sb3_usdc.envs.junction import JunctionMap
+from sb3_usdc.envs.junction import JunctionMap, RoutePath
 from sb3_usdc.envs.measurements import Measurements
 from sb3_usdc.envs.traffic import CIRCLE_OFFSETS, CIRCLE_RADIUS
 from sb3_usdc.scene import Scene
 
 PREDICTION_TIMES = tuple(0.25 * k for k in range(25))
 """Times of the obstacle predictions of a scene: 0 to 6 s (s)."""
+
+
+def first_conflict(junction: JunctionMap, path: RoutePath, ego: Vehicle) -> float:
+    """
+    Where the ego's front circle would first come near another route (m, arc length of ``path``): for each of its
+    circles, the first conflict of its route at the circle's own lateral offset from the centre line
+    (:meth:`~sb3_usdc.envs.junction.JunctionMap.first_conflict`), less the circle's distance behind the front circle;
+    the smallest. An ego that cuts a corner meets the next route earlier than its centre line does.
+    """
+    offsets = ego.REAR_AXLE_OFFSET + CIRCLE_OFFSETS
+    circles = np.asarray(ego.rear_axle) + offsets[:, None] * np.array([np.cos(ego.heading), np.sin(ego.heading)])
+    arcs, laterals, _ = path.project(circles)
+    fronts = [
+        junction.first_conflict(path.route, lateral) + arcs.max() - arc for arc, lateral in zip(arcs, laterals, strict=True)
+    ]
+    return float(min(fronts))
 
 
 def build_scene(
@@ -76,7 +92,7 @@ def build_scene(
         dt=dt,
         path_points=path.points,
         path_box_entry=path.box_entry,
-        path_first_conflict=path.first_conflict,
+        path_first_conflict=first_conflict(junction, path, ego),
         prediction_times=times,
         obstacle_predictions=predictions,
         prediction_owners=np.concatenate(owners) if owners else np.zeros(0, dtype=int),
