@@ -15,9 +15,11 @@ picks the states, nothing of it reaches the learner):
   where go is worth more than wait, and the mean gap.
 
 The monitor (``arrived``, ``crashed``, ``offroad`` per episode) gives the outcome shares per block of episodes, and
-how many of the collisions left the road. Usage (one core, ~12 min for 25,000 steps)::
+how many of the collisions left the road. ``--ent-coef``, ``--target-entropy``, ``--learning-starts`` and
+``--env-config`` change one thing for a lever's probe. Usage (one core, ~12 min for 25,000 steps)::
 
     OMP_NUM_THREADS=1 python -m benchmarks.scratch_diagnosis --steps 25000 --every 2500 --out docs/results/scratch/diagnosis
+    OMP_NUM_THREADS=1 python -m benchmarks.scratch_diagnosis --env-config '{"steering_range": [-0.45, 0.45]}' --out ...
 """
 
 from __future__ import annotations
@@ -138,6 +140,10 @@ def main() -> None:
     parser.add_argument("--probe-episodes", type=int, default=20)
     parser.add_argument("--block", type=int, default=50, help="episodes per block of the outcome table")
     parser.add_argument("--out", type=Path, required=True, help="folder for monitor.csv and diagnosis.json")
+    parser.add_argument("--ent-coef", default="auto", help="DSAC ent_coef (a lever: e.g. auto_0.1, the initial alpha)")
+    parser.add_argument("--target-entropy", default="auto", help="DSAC target_entropy (a lever: auto is -2)")
+    parser.add_argument("--learning-starts", type=int, default=None, help="random steps (a lever; the YAML's 5,000)")
+    parser.add_argument("--env-config", type=json.loads, default={}, help="environment config (JSON), e.g. a lever")
     args = parser.parse_args()
     th.set_num_threads(1)
     register_envs()
@@ -146,13 +152,15 @@ def main() -> None:
     observations, go = probe_states(args.probe_episodes, 70_000)
     print(f"{len(observations)} probe states in {time.perf_counter() - start:.0f} s", flush=True)
     conf = yaml.safe_load((HYPERPARAMS / "pure_dsac.yml").read_text())[ENV_ID]
-    env = Monitor(gym.make(ENV_ID), str(args.out / "monitor.csv"), info_keywords=("arrived", "crashed", "offroad"))
+    keys = ("arrived", "crashed", "offroad")
+    env = Monitor(gym.make(ENV_ID, config=args.env_config), str(args.out / "monitor.csv"), info_keywords=keys)
+    target_entropy = args.target_entropy if args.target_entropy == "auto" else float(args.target_entropy)
     model = DSAC(
         conf["policy"],
         env,
         learning_rate=conf["learning_rate"],
         buffer_size=conf["buffer_size"],
-        learning_starts=conf["learning_starts"],
+        learning_starts=conf["learning_starts"] if args.learning_starts is None else args.learning_starts,
         batch_size=conf["batch_size"],
         gamma=conf["gamma"],
         tau=conf["tau"],
@@ -160,6 +168,8 @@ def main() -> None:
         gradient_steps=conf["gradient_steps"],
         n_critics=conf["n_critics"],
         n_quantiles=conf["n_quantiles"],
+        ent_coef=args.ent_coef,
+        target_entropy=target_entropy,
         policy_kwargs={"net_arch": [256, 256]},
         seed=args.seed,
     )
