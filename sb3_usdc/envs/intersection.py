@@ -29,7 +29,7 @@ from sb3_usdc.envs.layout import TASKS, ObservationLayout
 from sb3_usdc.envs.measurements import Measurements, measure
 from sb3_usdc.envs.observation import IntersectionObservation
 from sb3_usdc.envs.rendering import offscreen_video_driver
-from sb3_usdc.envs.road import ARM_LENGTH, DrivableArea, IntersectionRoad, exit_arm, make_network, route_for
+from sb3_usdc.envs.road import ARM_LENGTH, MAJOR_ROADS, DrivableArea, IntersectionRoad, exit_arm, make_network, route_for
 from sb3_usdc.envs.scene_builder import build_scene
 from sb3_usdc.envs.traffic import JunctionIDMVehicle, JunctionTraffic
 from sb3_usdc.envs.vehicles import EGO_DYNAMICS, IntersectionIDMVehicle
@@ -84,6 +84,7 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
                 "yield_horizon": 2.0,  # [s] ("highway-env" traffic model only)
                 "crash_clear_time": 2.0,  # [s] crashed surrounding vehicles leave the road after this time
                 "yielding_share": 1.0,  # share of surrounding vehicles that give way at all ("junction" traffic)
+                "major_road": "crossing",  # the road with the right of way: "crossing", "ego" or "none" (road.MAJOR_ROADS)
                 "ego_dynamics": "kinematic",  # E23, or "dynamic" for highway-env's BicycleVehicle
                 "ego_speed_range": [5.0, 9.0],  # [m/s]
                 "ego_longitudinal_range": [60.0, 80.0],  # [m] along the 100 m incoming lane
@@ -167,11 +168,16 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
 
     def _check_config(self) -> None:
         config = self.config
-        if config["task"] not in TASK_CHOICES:
-            raise ValueError(f"unknown task {config['task']!r}, valid tasks are {', '.join(map(repr, TASK_CHOICES))}")
-        if config["ego_dynamics"] not in EGO_DYNAMICS:
-            valid = ", ".join(map(repr, EGO_DYNAMICS))
-            raise ValueError(f"unknown ego_dynamics {config['ego_dynamics']!r}, valid ones are {valid}")
+        choices = {
+            "task": TASK_CHOICES,
+            "ego_dynamics": EGO_DYNAMICS,
+            "reward_preset": REWARD_PRESETS,
+            "traffic_model": TRAFFIC_MODELS,
+            "major_road": MAJOR_ROADS,
+        }
+        for key, valid in choices.items():
+            if config[key] not in valid:
+                raise ValueError(f"unknown {key} {config[key]!r}, valid ones are {', '.join(map(repr, valid))}")
         sim, pol = config["simulation_frequency"], config["policy_frequency"]
         if not (isinstance(sim, int | np.integer) and isinstance(pol, int | np.integer)) or sim <= 0 or pol <= 0:
             raise ValueError(f"simulation_frequency and policy_frequency must be positive integers, got {sim!r} and {pol!r}")
@@ -193,9 +199,6 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
                 raise ValueError(f"{key} must be in [0, 1], got {config[key]!r}")
         if config["initial_vehicle_count"] < 0 or config["duration"] <= 0:
             raise ValueError("initial_vehicle_count must be >= 0 and duration > 0")
-        if config["reward_preset"] not in REWARD_PRESETS:
-            valid = ", ".join(map(repr, REWARD_PRESETS))
-            raise ValueError(f"unknown reward_preset {config['reward_preset']!r}, valid ones are {valid}")
         weights = self._reward_weights(config)
         for key in ("collision_reward", "arrived_reward"):
             if not np.isfinite(weights[key]):
@@ -203,9 +206,6 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
         weight = weights["destination_reward_weight"]
         if not (np.isfinite(weight) and weight >= 0.0):
             raise ValueError(f"destination_reward_weight must be finite and >= 0 (a cost on the distance), got {weight!r}")
-        if config["traffic_model"] not in TRAFFIC_MODELS:
-            valid = ", ".join(map(repr, TRAFFIC_MODELS))
-            raise ValueError(f"unknown traffic_model {config['traffic_model']!r}, valid ones are {valid}")
         if config["yielding_share"] < 1.0 and config["traffic_model"] != "junction":
             raise ValueError("yielding_share < 1 needs traffic_model 'junction' (highway-env's road decides its yielding)")
         if not config["crash_clear_time"] >= 0.0:
@@ -254,8 +254,9 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
     def _reset(self) -> None:
         fast = self.use_fast_paths
         network_class = FastRoadNetwork if fast else RoadNetwork
-        if type(getattr(self, "_network", None)) is not network_class:  # the lanes never change: build them once
-            self._network = make_network(network_class)
+        if getattr(self, "_network_key", None) != (network_class, self.config["major_road"]):  # build the lanes once
+            self._network_key = (network_class, self.config["major_road"])
+            self._network = make_network(network_class, self.config["major_road"])
             self.drivable_area = DrivableArea()
             self.junction = JunctionMap(self._network)
         road_class = FastIntersectionRoad if fast else IntersectionRoad

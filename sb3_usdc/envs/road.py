@@ -11,7 +11,8 @@ Geometry (world frame of highway-env, metres; arm ``c`` is arm 0 rotated by ``c 
   ``c + 2``.
 * Node names follow highway-env's intersection: ``o{c}`` (outer end of arm ``c``), ``ir{c}`` (box entry of arm
   ``c``), ``il{c}`` (box exit into arm ``c``). Priorities as highway-env: 3 for the horizontal (major) road straight
-  and right, 2 for its left turns, 1 for the vertical road straight and right, 0 for its left turns.
+  and right, 2 for its left turns, 1 for the vertical road straight and right, 0 for its left turns; the config key
+  ``major_road`` (:data:`MAJOR_ROADS`) may make the ego's vertical road the major one, or neither.
 * The drivable area is the union of the two road strips (``|x| <= 2w`` or ``|y| <= 2w``) and the box, minus the
   four kerb discs of radius ``D - 2w`` centred on the box corners.
 """
@@ -34,6 +35,10 @@ SPEED_LIMIT = 10.0
 """Speed limit of every lane (m/s), the IDM target speed."""
 KERB_RADIUS = BOX_HALF_SIZE - 2 * LANE_WIDTH
 """Radius of the kerb arcs at the four box corners (m)."""
+MAJOR_ROADS = {"crossing": (1, 3), "ego": (0, 2), "none": ()}
+"""Arms of the major road (priority 3, its left turns 2; the other arms 1 and 0) for each value of the config key
+``major_road``: the road that crosses the ego's (highway-env's horizontal road, the default), the ego's own (arm 0 and
+the oncoming arm 2), or neither (every arm 1 / 0: equal priorities, the earlier arrival first)."""
 
 
 def rotation(arm: int) -> np.ndarray:
@@ -62,19 +67,22 @@ def route_for(arm: int, turn: str, lane_id: int) -> list[LaneIndex]:
     return [(f"o{arm}", f"ir{arm}", lane_id), (f"ir{arm}", f"il{out}", box_id), (f"il{out}", f"o{out}", lane_id)]
 
 
-def make_network(network_class: type[RoadNetwork] = RoadNetwork) -> RoadNetwork:
+def make_network(network_class: type[RoadNetwork] = RoadNetwork, major_road: str = "crossing") -> RoadNetwork:
     """
     Build the road network of the bidirectional four-lane intersection (see the module docstring).
 
     :param network_class: :class:`RoadNetwork` or a subclass such as ``fast_paths.FastRoadNetwork``
+    :param major_road: a key of :data:`MAJOR_ROADS`, which arms have the right of way
     """
+    if major_road not in MAJOR_ROADS:
+        raise ValueError(f"unknown major_road {major_road!r}, valid ones are {', '.join(map(repr, MAJOR_ROADS))}")
     w, d, a = LANE_WIDTH, BOX_HALF_SIZE, ARM_LENGTH
     n, c, s = LineType.NONE, LineType.CONTINUOUS, LineType.STRIPED
     net = network_class()
     for arm in range(4):
         rot = rotation(arm)
         angle = np.radians(90 * arm)
-        priority = 3 if arm % 2 else 1
+        priority = 3 if arm in MAJOR_ROADS[major_road] else 1
         incoming_lines = ([c, s], [n, c])
         outgoing_lines = ([n, s], [n, c])
         for lane_id in range(2):
