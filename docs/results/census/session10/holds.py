@@ -1,9 +1,11 @@
 """Who holds the ego in the filter-held frozen episodes: per held waiting step, the row vehicles by arm, whether their
 actual route conflicts with the ego's, whether they are yielding (traffic ground truth) now or within the next 3 s."""
-import json, sys
+
+import json
+import sys
 from collections import Counter
-import numpy as np
-from benchmarks.collision_census import row_vehicles, HOLD_MARGIN
+
+from benchmarks.collision_census import HOLD_MARGIN, row_vehicles
 from sb3_usdc.evaluate import load_model, make_test_env
 
 task, mode, seeds = sys.argv[1], sys.argv[2], [int(s) for s in sys.argv[3].split(",")]
@@ -37,8 +39,7 @@ for seed in seeds:
         steps.append((held, speed, desc, s["stage"]))
         yield_log.append(yielding_now)
     c = Counter()
-    n = len(steps)
-    for k, (held, speed, desc, stage) in enumerate(steps):
+    for k, (held, _speed, desc, stage) in enumerate(steps):
         if not held:
             continue
         c["held"] += 1

@@ -1,5 +1,9 @@
 """Census with PathRows fields patched: python sweep.py OUT.json TASK MODE N SEED key=value ... (numbers as floats)"""
-import dataclasses, json, sys
+
+import dataclasses
+import json
+import sys
+
 import benchmarks.collision_census as cc
 
 

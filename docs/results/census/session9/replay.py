@@ -1,6 +1,10 @@
-import sys, numpy as np
+import sys
+
+import numpy as np
+
 from benchmarks.collision_census import row_vehicles
 from sb3_usdc.evaluate import load_model, make_test_env
+
 task, seed, mode = sys.argv[1], int(sys.argv[2]), sys.argv[3]
 every = int(sys.argv[4]) if len(sys.argv) > 4 else 5
 model = load_model(sys.argv[5] if len(sys.argv) > 5 else "sb3_usdc/data/usdc_intersection.zip", "usdc")
@@ -18,9 +22,23 @@ while not done:
     done = term or trunc
     s = info.get("safety", {})
     if k % every == 0 or done:
-        near = [v for v in base.measurements.others if np.linalg.norm(v.position - ego.position) < base.config["perception_distance"]]
+        near = [
+            v
+            for v in base.measurements.others
+            if np.linalg.norm(v.position - ego.position) < base.config["perception_distance"]
+        ]
         rv = [v for v in near if id(v) in rows]
-        desc = "; ".join(f"{getattr(v,'route_key',None) and str(v.route_key)[:40]} p=({v.position[0]:.0f},{v.position[1]:.0f}) v={v.speed:.1f}" for v in rv)
-        print(f"t={base.time:5.1f} arc={arc:6.1f} v={ego.speed:4.1f} stage={s.get('stage')} ex={s.get('executed')} rl={np.round(s.get('rl_action', action),2)} x={np.round(s.get('executed_action', action),2)} vote={s.get('vote_share', float('nan')):.2f} p={s.get('p', float('nan')):.2f} margin={s.get('margin', float('nan')):.2f} rows[{len(rv)}]: {desc}")
+        desc = "; ".join(
+            f"{getattr(v, 'route_key', None) and str(v.route_key)[:40]} "
+            f"p=({v.position[0]:.0f},{v.position[1]:.0f}) v={v.speed:.1f}"
+            for v in rv
+        )
+        nan = float("nan")
+        print(
+            f"t={base.time:5.1f} arc={arc:6.1f} v={ego.speed:4.1f} stage={s.get('stage')} ex={s.get('executed')} "
+            f"rl={np.round(s.get('rl_action', action), 2)} x={np.round(s.get('executed_action', action), 2)} "
+            f"vote={s.get('vote_share', nan):.2f} p={s.get('p', nan):.2f} margin={s.get('margin', nan):.2f} "
+            f"rows[{len(rv)}]: {desc}"
+        )
     k += 1
 print("arrived", info["arrived"], "crashed", info["crashed"])

@@ -1,5 +1,9 @@
 """Census with PathRows fields patched: python sweep.py OUT.json TASK MODE N SEED key=value ..."""
-import dataclasses, json, sys
+
+import dataclasses
+import json
+import sys
+
 import benchmarks.collision_census as cc
 
 out, task, mode, n, seed = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4]), int(sys.argv[5])
