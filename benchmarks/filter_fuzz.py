@@ -48,6 +48,7 @@ import torch
 from sb3_usdc.envs import ENV_ID, TASKS, register_envs
 from sb3_usdc.envs.drivers import LaneFollower, RuleBasedExpert
 from sb3_usdc.evaluate import load_model, make_test_env
+from sb3_usdc.safety import HOCBFSafetyFilter, attach_model
 from sb3_usdc.safety.filter import FilterResult, SafetyFilter
 from sb3_usdc.safety.ladder import BACKENDS, LEAST_VIOLATION_SPEED, LinearRows
 from sb3_usdc.safety.pareto import admissible_actions, lattice_violations
@@ -279,8 +280,6 @@ def closed_loop(
     :param rows: the filter's ``constraints`` to run ("path", the default, and/or "paper")
     :param modes: the filter's modes to run ("usdc" and/or "direct")
     """
-    from sb3_usdc.safety import HOCBFSafetyFilter, attach_model
-
     model = load_model(model_path, "usdc")
     results: dict[str, Any] = {}
     for constraints in rows:

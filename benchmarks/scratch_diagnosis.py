@@ -154,25 +154,14 @@ def main() -> None:
     conf = yaml.safe_load((HYPERPARAMS / "pure_dsac.yml").read_text())[ENV_ID]
     keys = ("arrived", "crashed", "offroad")
     env = Monitor(gym.make(ENV_ID, config=args.env_config), str(args.out / "monitor.csv"), info_keywords=keys)
-    target_entropy = args.target_entropy if args.target_entropy == "auto" else float(args.target_entropy)
-    model = DSAC(
-        conf["policy"],
-        env,
-        learning_rate=conf["learning_rate"],
-        buffer_size=conf["buffer_size"],
-        learning_starts=conf["learning_starts"] if args.learning_starts is None else args.learning_starts,
-        batch_size=conf["batch_size"],
-        gamma=conf["gamma"],
-        tau=conf["tau"],
-        train_freq=conf["train_freq"],
-        gradient_steps=conf["gradient_steps"],
-        n_critics=conf["n_critics"],
-        n_quantiles=conf["n_quantiles"],
-        ent_coef=args.ent_coef,
-        target_entropy=target_entropy,
-        policy_kwargs={"net_arch": [256, 256]},
-        seed=args.seed,
-    )
+    # the YAML's hyperparameters as rl-zoo3 reads them (policy_kwargs a Python expression), then the probe's flags
+    hyperparameters = {k: v for k, v in conf.items() if k not in ("policy", "n_timesteps", "monitor_kwargs")}
+    hyperparameters["policy_kwargs"] = eval(hyperparameters["policy_kwargs"], {"dict": dict})
+    hyperparameters["ent_coef"] = args.ent_coef
+    hyperparameters["target_entropy"] = args.target_entropy if args.target_entropy == "auto" else float(args.target_entropy)
+    if args.learning_starts is not None:
+        hyperparameters["learning_starts"] = args.learning_starts
+    model = DSAC(conf["policy"], env, seed=args.seed, **hyperparameters)
     probe = ProbeCallback(observations, go, args.every)
     model.learn(args.steps, callback=probe)
     env.close()

@@ -9,6 +9,8 @@ vehicle's internal state; the plane geometry and the travel-time model are :mod:
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from highway_env.road.lane import CircularLane
 from highway_env.road.road import LaneIndex, RoadNetwork
@@ -99,18 +101,9 @@ class JunctionMap:
                     route = tuple(route_for(arm, turn, lane_id))
                     self.paths[route] = RoutePath(network, route)
         self.zones: dict[tuple[RouteKey, RouteKey], tuple[float, float]] = {}
-        for key_a, path_a in self.paths.items():
-            arcs = np.arange(path_a.box_entry, path_a.box_exit + EXIT_MARGIN, 0.5)
-            samples = path_a.point_at(arcs)
-            for key_b, path_b in self.paths.items():
-                if key_a[0] == key_b[0]:
-                    continue
-                arc_b, offset, _ = path_b.project(samples)
-                inside = (
-                    (np.abs(offset) < CONFLICT_WIDTH) & (arc_b >= path_b.box_entry) & (arc_b <= path_b.box_exit + EXIT_MARGIN)
-                )
-                if inside.any():
-                    self.zones[key_a, key_b] = (float(arcs[inside].min()), float(arcs[inside].max()))
+        for key_a in self.paths:
+            for key_b, zone in self._near_routes(key_a, 0.0).items():
+                self.zones[key_a, key_b] = zone
         self.keys = list(self.paths)
         self.index = {key: p for p, key in enumerate(self.keys)}
         self._all_paths = PolylineSet(list(self.paths.values()))
@@ -129,27 +122,36 @@ class JunctionMap:
         :param route: a key of :attr:`paths`
         :param offset: lateral offset from the route's centre line (m)
         """
-        step = int(np.sign(offset) * np.ceil(abs(offset) / OFFSET_STEP - 1e-9))
+        step = int(math.copysign(math.ceil(abs(offset) / OFFSET_STEP - 1e-9), offset))
         key = (tuple(route), step)
         if key not in self._first_conflicts:
-            path = self.paths[key[0]]
-            arcs = np.arange(path.box_entry, path.box_exit + EXIT_MARGIN, 0.5)
-            tangents = path.tangent_at(arcs)
-            samples = path.point_at(arcs) + step * OFFSET_STEP * np.stack([-tangents[:, 1], tangents[:, 0]], axis=-1)
-            first = path.box_exit
-            for other, other_path in self.paths.items():
-                if other[0] == key[0][0]:
-                    continue
-                arc_b, offset_b, _ = other_path.project(samples)
-                inside = (
-                    (np.abs(offset_b) < CONFLICT_WIDTH)
-                    & (arc_b >= other_path.box_entry)
-                    & (arc_b <= other_path.box_exit + EXIT_MARGIN)
-                )
-                if inside.any():
-                    first = min(first, float(arcs[inside].min()))
-            self._first_conflicts[key] = first
+            near = self._near_routes(key[0], step * OFFSET_STEP)
+            self._first_conflicts[key] = min((zone[0] for zone in near.values()), default=self.paths[key[0]].box_exit)
         return self._first_conflicts[key]
+
+    def _near_routes(self, route: RouteKey, offset: float) -> dict[RouteKey, tuple[float, float]]:
+        """
+        Per other route (not sharing ``route``'s incoming lane): the arc interval ``[enter, leave]`` of ``route``, from
+        its stop line to :data:`EXIT_MARGIN` into its exit lane, where its centre line shifted ``offset`` sideways
+        (positive to the left) is within :data:`CONFLICT_WIDTH` of the other's centre line inside the other's box part;
+        routes that never come that near are left out. With ``offset`` 0 these are the conflict zones.
+        """
+        path = self.paths[route]
+        arcs = np.arange(path.box_entry, path.box_exit + EXIT_MARGIN, 0.5)
+        samples = path.point_at(arcs)
+        if offset:
+            tangents = path.tangent_at(arcs)
+            samples = samples + offset * np.stack([-tangents[:, 1], tangents[:, 0]], axis=-1)
+        near = {}
+        for other, other_path in self.paths.items():
+            if other[0] == route[0]:
+                continue
+            arc_b, offset_b, _ = other_path.project(samples)
+            in_box = (arc_b >= other_path.box_entry) & (arc_b <= other_path.box_exit + EXIT_MARGIN)
+            inside = (np.abs(offset_b) < CONFLICT_WIDTH) & in_box
+            if inside.any():
+                near[other] = (float(arcs[inside].min()), float(arcs[inside].max()))
+        return near
 
     def project_all(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """

@@ -24,10 +24,9 @@ def first_conflict(junction: JunctionMap, path: RoutePath, ego: Vehicle) -> floa
     offsets = ego.REAR_AXLE_OFFSET + CIRCLE_OFFSETS
     circles = np.asarray(ego.rear_axle) + offsets[:, None] * np.array([np.cos(ego.heading), np.sin(ego.heading)])
     arcs, laterals, _ = path.project(circles)
-    fronts = [
-        junction.first_conflict(path.route, lateral) + arcs.max() - arc for arc, lateral in zip(arcs, laterals, strict=True)
-    ]
-    return float(min(fronts))
+    front = float(arcs.max())
+    pairs = zip(arcs.tolist(), laterals.tolist(), strict=True)
+    return min(junction.first_conflict(path.route, lateral) + front - arc for arc, lateral in pairs)
 
 
 def build_scene(

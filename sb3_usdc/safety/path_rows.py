@@ -292,7 +292,8 @@ class PathRows:
         along = np.where(merging, along_in, along)
         target = np.where(merging, virtual, target)
         h_leader = target - front - reach - self.buffer - stopping + along**2 / (2.0 * self.braking)
-        # crossing later: stop before the box (a conflict in it, while that is still possible), else before it;
+        # crossing later: stop at the waiting point (the box entry, or the first conflict zone with wait_point
+        # "conflict") for a conflict beyond it, while that is still possible, else before the conflict itself;
         # committed (cannot stop before the conflict even at full braking): keep moving
         to_conflict = s_in - front - reach
         h_conflict = to_conflict - self.buffer - stopping
@@ -300,9 +301,9 @@ class PathRows:
         if self.wait_point == "conflict" and scene.path_first_conflict is not None:
             wait_arc = scene.path_first_conflict
         if wait_arc is not None:
-            to_box = wait_arc - front - scene.ego_radius
-            before_box = (s_in > wait_arc) & (to_box >= full_stop)
-            h_conflict = np.where(before_box, to_box - self.buffer - stopping, h_conflict)
+            to_wait = wait_arc - front - scene.ego_radius
+            waits = (s_in > wait_arc) & (to_wait >= full_stop)
+            h_conflict = np.where(waits, to_wait - self.buffer - stopping, h_conflict)
         crossing = ~now & ~merging
         h = np.where(crossing, h_conflict, h_leader)
         speeds = np.where(crossing, 0.0, along)
