@@ -5,10 +5,11 @@ Two experiments, fixed seeds (episode ``i`` of a task is reset with ``--seed + i
 
 * ``stops``: a lane follower that never yields brakes (at most 5 m/s^2) to a stop point on its route and waits
   there; the stop points lie every ``--spacing`` m from the front at the stop line to the rear at the box exit
-  (episode ``i`` takes point ``i mod n``). A **hit** is a collision after the ego has stood still (below
-  :data:`STILL_SPEED`) for :data:`SETTLE` s with a vehicle that was farther than its own braking distance
-  (``v^2 / (2 * 5 m/s^2)``, bumper to bumper) when the ego came to rest: the traffic could have stopped.
-  Collisions on the way there, while stopping or with a vehicle too close to stop are counted apart.
+  (episode ``i`` takes point ``i mod n``), on its route's centre line or shifted sideways by ``--offsets`` (episode
+  ``i`` takes offset ``(i // n) mod k``: every point at every offset in turn). A **hit** is a collision after the ego
+  has stood still (below :data:`STILL_SPEED`) for :data:`SETTLE` s with a vehicle that was farther than its own
+  braking distance (``v^2 / (2 * 5 m/s^2)``, bumper to bumper) when the ego came to rest: the traffic could have
+  stopped. Collisions on the way there, while stopping or with a vehicle too close to stop are counted apart.
 * ``census``: every collision of a driver classified by cause: ``off road``; ``ego into vehicle`` (the ego's
   closing speed towards the other is the larger); ``vehicle into stopped ego`` (ego below 0.5 m/s) or ``vehicle into
   moving ego``; with the filter's stage and executed label on the last step and the most severe stage in the last
@@ -89,19 +90,27 @@ def colliding_vehicle(base):
     return min(crashed, key=lambda v: circle_gap(ego, v)) if crashed else None
 
 
-def stops(episodes: int, seed: int, policy_frequency: int, spacing: float, tasks: tuple[str, ...]) -> dict:
-    """The ``stops`` experiment (module docstring): hits per task and stop point."""
+def stops(
+    episodes: int,
+    seed: int,
+    policy_frequency: int,
+    spacing: float,
+    tasks: tuple[str, ...],
+    offsets: tuple[float, ...] = (0.0,),
+) -> dict:
+    """The ``stops`` experiment (module docstring): hits per task, stop point and lateral offset."""
     results = {}
     for task in tasks:
         env = make_test_env(task, "off", None, {"policy_frequency": policy_frequency})
         driver = LaneFollower(env)
-        counts, hits = Counter(), []
+        counts, hits, offset_hits = Counter(), [], Counter()
         start = time.perf_counter()
         for episode in range(episodes):
             env.reset(seed=seed + episode)
             base = env.unwrapped
             arcs = stop_arcs(driver.path, base.vehicle.LENGTH, spacing)
             driver.stop_at = float(arcs[episode % len(arcs)])
+            driver.lateral_offset = float(offsets[(episode // len(arcs)) % len(offsets)])
             still, rest_state, done = 0.0, None, False
             while not done:
                 _, _, terminated, truncated, info = env.step(driver.predict(np.zeros(1))[0])
@@ -126,15 +135,20 @@ def stops(episodes: int, seed: int, policy_frequency: int, spacing: float, tasks
                 counts["hit while settling"] += 1
             elif other is None or id(other) not in rest_state:
                 counts["hit by a vehicle spawned later"] += 1
-                hits.append({"seed": seed + episode, "stop_arc": driver.stop_at, "spawned": True})
+                offset_hits[driver.lateral_offset] += 1
+                hits.append(
+                    {"seed": seed + episode, "stop_arc": driver.stop_at, "offset": driver.lateral_offset, "spawned": True}
+                )
             else:
                 gap, braking = rest_state[id(other)]
                 if gap > braking:
                     counts["hit"] += 1
+                    offset_hits[driver.lateral_offset] += 1
                     hits.append(
                         {
                             "seed": seed + episode,
                             "stop_arc": round(driver.stop_at - driver.path.box_entry, 1),
+                            "offset": driver.lateral_offset,
                             "still_s": round(still, 2),
                             "gap_at_rest": round(gap, 2),
                             "braking_distance_at_rest": round(braking, 2),
@@ -150,6 +164,8 @@ def stops(episodes: int, seed: int, policy_frequency: int, spacing: float, tasks
             "stop_points": len(arcs),
             **counts,
             "hit_rate": (counts["hit"] + counts["hit by a vehicle spawned later"]) / max(stood, 1),
+            "offsets": list(offsets),
+            "hits_per_offset": {str(offset): offset_hits[offset] for offset in offsets},
             "hits": hits,
             "seconds": round(time.perf_counter() - start, 1),
         }
@@ -392,6 +408,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=20_000, help="episode i is reset with seed + i")
     parser.add_argument("--policy-frequency", type=int, default=10, help="policy frequency (Hz)")
     parser.add_argument("--spacing", type=float, default=2.0, help="stops: distance between stop points (m)")
+    parser.add_argument(
+        "--offsets", type=float, nargs="+", default=[0.0], help="stops: lateral offsets of the stop points (m, + left)"
+    )
     parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
     parser.add_argument(
         "--driver", default="model", choices=("model", "expert", "never-yield", "stop-anywhere", "full-throttle")
@@ -412,7 +431,7 @@ def main(argv: list[str] | None = None) -> None:
     start = time.perf_counter()
     tasks = tuple(args.tasks)
     if args.what == "stops":
-        results = stops(args.episodes, args.seed, args.policy_frequency, args.spacing, tasks)
+        results = stops(args.episodes, args.seed, args.policy_frequency, args.spacing, tasks, tuple(args.offsets))
     else:
         results = census(
             args.driver, args.model, args.algo, args.filter_mode, args.episodes, args.seed, tasks, args.policy_frequency

@@ -366,6 +366,22 @@ def test_lane_follower_stops_and_stays():
         LaneFollower(env, stop_at="kerb")
 
 
+@pytest.mark.parametrize("offset", [-1.5, 1.5])
+def test_lane_follower_stops_at_a_lateral_offset(offset):
+    """The ``stops`` census at lateral offsets: the follower holds the shifted line (within 0.25 m) and stops on it."""
+    env = make_env(task="left", initial_vehicle_count=0, spawn_probability=0.0, policy_frequency=10, duration=8.0)
+    follower = LaneFollower(env, lateral_offset=offset)
+    env.reset(seed=0)
+    follower.stop_at = follower.path.box_entry + 8.0
+    info = run(env, follower, seed=0)
+    base = env.unwrapped
+    arc, lateral, _ = follower.path.project(base.vehicle.position[None])
+    assert info["frozen"] and info["speed"] < 0.1
+    assert lateral[0] == pytest.approx(offset, abs=0.25) and arc[0] == pytest.approx(follower.stop_at, abs=0.5)
+    with pytest.raises(ValueError, match="lateral_offset"):
+        LaneFollower(env, lateral_offset=float("nan"))
+
+
 def test_return_ordering_success_frozen_collision():
     """A success scores far above waiting out the clock, and waiting above a collision (docs/environment.md)."""
     returns = {}

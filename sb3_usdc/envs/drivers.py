@@ -56,11 +56,16 @@ class ScriptedDriver:
     :param env: the intersection environment (wrappers such as the safety filter are fine)
     :param lookahead_time: pure-pursuit look-ahead per unit speed (s); the look-ahead distance is
         ``clip(lookahead_time * v, 4, 12)`` m from the rear axle
+    :param lateral_offset: the line it follows, shifted this far sideways from the route's centre line (m, positive to
+        the left)
     """
 
-    def __init__(self, env: gym.Env, lookahead_time: float = 0.8) -> None:
+    def __init__(self, env: gym.Env, lookahead_time: float = 0.8, lateral_offset: float = 0.0) -> None:
+        if not np.isfinite(lateral_offset):
+            raise ValueError(f"lateral_offset must be a finite number of metres, got {lateral_offset!r}")
         self.env = env
         self.lookahead_time = lookahead_time
+        self.lateral_offset = float(lateral_offset)
 
     @property
     def base(self):
@@ -77,12 +82,16 @@ class ScriptedDriver:
         return float(self.path.project(self.base.vehicle.position[None])[0][0])
 
     def steering(self) -> float:
-        """Pure pursuit ``delta = atan(2 L sin(alpha) / l_d)`` on the route point ``l_d`` ahead of the rear axle (rad)."""
+        """Pure pursuit ``delta = atan(2 L sin(alpha) / l_d)`` on the route point ``l_d`` ahead of the rear axle, shifted
+        by ``lateral_offset`` (rad)."""
         ego = self.base.vehicle
         rear = ego.rear_axle
         lookahead = float(np.clip(self.lookahead_time * ego.speed, 4.0, 12.0))
         arc = self.path.project(rear[None])[0][0]
         target = self.path.point_at(np.array([arc + lookahead]))[0]
+        if self.lateral_offset:
+            tangent = self.path.tangent_at(np.array([arc + lookahead]))[0]
+            target = target + self.lateral_offset * np.array([-tangent[1], tangent[0]])
         alpha = np.arctan2(target[1] - rear[1], target[0] - rear[0]) - ego.heading
         return float(np.arctan2(2.0 * ego.WHEELBASE * np.sin(alpha), lookahead))
 
@@ -120,12 +129,21 @@ class LaneFollower(ScriptedDriver):
     :param stop_at: where to stop and stay: None (never), ``"line"`` (at the stop line), ``"box"`` (halfway through
         the box), ``"exit"`` (8 m into the exit lane), or an arc length of the ego's centre along its route (m)
     :param gain: speed-tracking gain (1/s)
+    :param lateral_offset: the line it follows, shifted this far sideways from the lane's centre line (m, positive to
+        the left)
     """
 
     STOP_PLACES = ("line", "box", "exit")
 
-    def __init__(self, env: gym.Env, speed: float = 8.0, stop_at: str | float | None = None, gain: float = 1.5) -> None:
-        super().__init__(env)
+    def __init__(
+        self,
+        env: gym.Env,
+        speed: float = 8.0,
+        stop_at: str | float | None = None,
+        gain: float = 1.5,
+        lateral_offset: float = 0.0,
+    ) -> None:
+        super().__init__(env, lateral_offset=lateral_offset)
         if isinstance(stop_at, str) and stop_at not in self.STOP_PLACES:
             raise ValueError(f"stop_at must be None, an arc length or one of {self.STOP_PLACES}, got {stop_at!r}")
         self.speed, self.stop_at, self.gain = speed, stop_at, gain
