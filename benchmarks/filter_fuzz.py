@@ -293,7 +293,7 @@ def closed_loop(
                 start = time.perf_counter()
                 for episode in range(episodes):
                     obs, _ = env.reset(seed=seed + episode)
-                    done = False
+                    done, step = False, 0
                     while not done:
                         action = model.predict(obs, deterministic=True)[0]
                         scene = env.unwrapped.scene()
@@ -308,12 +308,18 @@ def closed_loop(
                             u_rl = scene.to_physical(np.clip(action, -1.0, 1.0))
                             flt = env.safety_filter
                             classes = "+".join(violated_classes(flt, scene, u_rl, flt.margin(scene.dt, 0.0)))
-                            cases.append({"classes": classes, **raw_soft_evidence(flt, scene, u_rl), "task": task})
+                            # the soft stage's decisions (statuses) again: they depend on W(0) only, not on sigma
+                            statuses = flt.solve(scene, u_rl, 0.0).statuses
+                            where = {"task": task, "seed": seed + episode, "step": step, "speed": float(scene.ego_state[2])}
+                            evidence = raw_soft_evidence(flt, scene, u_rl)
+                            cases.append({"classes": classes, **evidence, **where, "statuses": statuses})
+                        step += 1
                     counts[f"outcome:{'collision' if info['crashed'] else 'success' if info['arrived'] else 'frozen'}"] += 1
                 env.close()
                 key = f"{constraints}/{mode}/{task}"
                 results[key] = {"counts": dict(counts), "raw_soft_share": counts["raw_soft"] / max(counts["calls"], 1)}
                 results[key]["raw_soft_classes"] = summarise_evidence(cases) if cases else {}
+                results[key]["raw_soft_cases"] = cases
                 print(f"{key}: {counts['raw_soft']} raw soft u_RL in {counts['calls']} filter calls; {dict(counts)}; "
                       f"{time.perf_counter() - start:.0f} s", flush=True)  # fmt: skip
     return results

@@ -455,20 +455,60 @@ def test_soft_stage_brakes_for_the_car_ahead_whatever_the_car_behind_wants():
 
 
 @pytest.mark.parametrize("backend", ["fast", "cvxpy"])
-def test_soft_stage_does_not_brake_for_a_lane_corridor_row(backend):
+@pytest.mark.parametrize("speed, braking", [(2.0, 2.0), (4.8, 2.0), (5.0, 0.0), (5.2, -2.0)])
+def test_soft_stage_does_not_brake_for_a_lane_corridor_row_at_low_speed(backend, speed, braking):
     """
     A drift the steering cannot correct within a step (a road row that no input meets, braking helps a little): as a
-    kerb row the soft stage brakes for it; as a lane-corridor row it leaves it to the steering and keeps u_RL's
-    acceleration (census, seed 777014: braking for the corridor crawled the ego through the box for 7 s).
+    kerb row the soft stage brakes for it; as a lane-corridor row, where the ego would not keep CORRIDOR_BRAKING_SPEED
+    (5 m/s) even at u_RL's acceleration (2 m/s^2 for 0.1 s: up to 4.8 m/s), it leaves it to the steering and keeps
+    u_RL's acceleration (census, seed 777014: braking for the corridor crawled the ego through the box at 2.5 m/s for
+    7 s); faster, it brakes only down to 5 m/s at the end of the step: ``a = (5 - v) / 0.1``.
     """
     flt = SafetyFilter(backend=backend)
     matrix, rhs, road, target = np.array([[-0.1, 1.0]]), np.array([2.0]), np.array([True]), np.array([2.0, 0.3])
-    kerb = linear_ladder(flt, matrix, rhs, road, target)
-    corridor = linear_ladder(flt, matrix, rhs, road, target, lane=np.array([True]))
+    kerb = linear_ladder(flt, matrix, rhs, road, target, speed=speed)
+    corridor = linear_ladder(flt, matrix, rhs, road, target, speed=speed, lane=np.array([True]))
     assert kerb.stage == corridor.stage == "soft"
     assert kerb.u[0] == pytest.approx(-5.0, abs=1e-6)  # braking buys 0.1 per m/s^2 at a weight of rho = 100
-    assert corridor.u[0] == pytest.approx(2.0, abs=1e-6)
+    # least-violation steering tan = 1; the corridor row counts down to its floor, the kink of the soft objective
+    assert corridor.u[0] == pytest.approx(braking, abs=1e-6)
     assert kerb.u[1] == pytest.approx(corridor.u[1])  # the same least-violation steering
+
+
+@pytest.mark.parametrize("backend", ["fast", "cvxpy"])
+def test_soft_stage_brakes_for_a_lane_corridor_row_at_speed(backend):
+    """
+    At speed (8 m/s, the right turn's raw soft u_RL of session 10) the same corridor row counts like a kerb row down
+    to CORRIDOR_BRAKING_SPEED: here a_floor = (5 - 8) / 0.1 = -30 is below a_min, so the soft stage brakes fully, and
+    with a floor inside the range it brakes only down to the floor (u_RL executed no longer: intervened).
+    """
+    flt = SafetyFilter(backend=backend)
+    matrix, rhs, road, target = np.array([[-0.1, 1.0]]), np.array([2.0]), np.array([True]), np.array([2.0, 0.3])
+    corridor = linear_ladder(flt, matrix, rhs, road, target, speed=8.0, lane=np.array([True]))
+    assert corridor.stage == "soft" and not corridor.meets_rows
+    np.testing.assert_allclose(corridor.u, [-5.0, 1.0], atol=1e-6)  # full braking, least-violation steering
+    # an obstacle row ahead that braking fully meets decides alone where the corridor row's floor is reached first
+    matrix, rhs = np.array([[-0.1, 1.0], [-1.0, 0.0]]), np.array([2.0, 1.0])
+    road, lane = np.array([True, False]), np.array([True, False])
+    corridor = linear_ladder(flt, matrix, rhs, road, target, speed=5.3, lane=lane)
+    assert corridor.stage == "soft"
+    assert corridor.u[0] == pytest.approx(-3.0, abs=1e-6)  # floor (5 - 5.3) / 0.1; the obstacle row holds there
+
+
+def test_braking_floor_rhs_counts_the_violation_down_to_the_floor_only():
+    """``max(0, b' - A u)`` is ``max(0, b - A (max(a, a_floor), t))`` less a constant, on random rows braking helps."""
+    from sb3_usdc.safety.ladder import braking_floor_rhs
+
+    rng = np.random.default_rng(3)
+    for _ in range(100):
+        matrix = np.column_stack([-rng.exponential(1.0, 6), rng.normal(size=6)])
+        rhs, floor = rng.normal(0.0, 3.0, 6), np.array([rng.uniform(-6.0, 3.0), rng.uniform(-1.0, 1.0)])
+        shifted = braking_floor_rhs(matrix, rhs, floor)
+        constant = np.maximum(rhs - matrix @ floor, 0.0)
+        for a in np.linspace(-8.0, 5.0, 27):
+            u, read = np.array([a, floor[1]]), np.array([max(a, floor[0]), floor[1]])
+            np.testing.assert_allclose(np.maximum(shifted - matrix @ u, 0.0) + constant, np.maximum(rhs - matrix @ read, 0.0))
+    np.testing.assert_array_equal(braking_floor_rhs(np.array([[-1.0, 0.0]]), np.array([-2.0]), np.zeros(2)), [-2.0])
 
 
 @pytest.mark.parametrize("backend", ["fast", "cvxpy"])

@@ -30,7 +30,7 @@ def test_admissible_actions_brake_no_harder_than_u_rl_and_never_reverse():
 
 
 def linear_problem(matrix: np.ndarray, rhs: np.ndarray, target: np.ndarray, speed: float, dt: float = 0.1) -> LadderProblem:
-    """Lane-corridor rows ``g_i(u) = A_i u - b_i`` (braking-only soft stage leaves them to the search)."""
+    """Lane-corridor rows ``g_i(u) = A_i u - b_i`` (below CORRIDOR_BRAKING_SPEED the soft stage leaves them to the search)."""
     rows = TTCBFRows(h=np.ones(len(rhs)), coefficients=np.column_stack([-rhs, matrix, np.zeros((len(rhs), 2))]))
     lane = np.ones(len(rhs), dtype=bool)
     return LadderProblem(
@@ -49,6 +49,8 @@ def test_the_search_neither_reverses_nor_holds_a_car_at_rest(backend):
     the line for good). The car does not reverse: standing (a = 0, t = 0.5; violations (1, 0, 1)) is what braking
     does at rest, and it holds the car as well. The search brakes no harder than u_RL: a in [2, 3], where -a >= 1
     only gets worse, so a = 2 with t = 0.5: violations (3, 0, 1) against u_RL's (3, 0.5, 1), the steering alone.
+    At 8 m/s, above CORRIDOR_BRAKING_SPEED, the soft stage brakes for the first row itself (a = -1, u_RL's steering:
+    ``soft_steering="rl"``) and no search is needed.
     """
     flt = SafetyFilter(backend=backend, soft_steering="rl")
     matrix, rhs = np.array([[-1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]), np.array([1.0, 0.5, 1.0])
@@ -58,11 +60,15 @@ def test_the_search_neither_reverses_nor_holds_a_car_at_rest(backend):
     np.testing.assert_allclose(whole_box, [-1.0, 0.5])  # the nearest of the actions that meet the first two rows
     standing = pareto_improvement(problem.rows, target, np.array([0.0, -1.0]), HIGH, 0.0, problem.linear.norms, PARETO_GRID)
     np.testing.assert_allclose(standing, [0.0, 0.5])  # a >= -v / dt alone
-    for speed in (0.0, 0.5, 8.0):
+    for speed in (0.0, 0.5, 4.0):
         log = SolveLog()
         outcome = flt.ladder.run(linear_problem(matrix, rhs, target, speed=speed), log)
         assert outcome.stage == "soft" and "soft:pareto" in log.statuses and not outcome.meets_rows
         np.testing.assert_allclose(outcome.u, [2.0, 0.5], atol=1e-12)
+    log = SolveLog()
+    outcome = flt.ladder.run(linear_problem(matrix, rhs, target, speed=8.0), log)
+    assert outcome.stage == "soft" and "soft:pareto" not in log.statuses and not outcome.meets_rows
+    np.testing.assert_allclose(outcome.u, [-1.0, 0.0], atol=1e-6)
 
 
 def test_no_better_action_for_a_follower_at_rest_behind_a_car_waiting_at_the_line():

@@ -64,6 +64,24 @@ SOFT_STEERINGS = ("road", "rl")
 STAGES = ("none", "hard", "relaxed", "soft", "emergency")
 LEAST_VIOLATION_SPEED = 1.0
 """Speed (m/s) from which the soft stage steers to break the road rows least where no steering meets them."""
+CORRIDOR_BRAKING_SPEED = 5.0
+"""Speed (m/s) down to which the soft stage brakes for a lane-corridor row (:func:`braking_floor_rhs`): twice the
+2.5 m/s at which braking for the corridor crawled the ego through the box (census seed 777014)."""
+
+
+def braking_floor_rhs(matrix: np.ndarray, rhs: np.ndarray, floor: np.ndarray) -> np.ndarray:
+    """
+    The right-hand sides with which rows ``A u >= b`` that braking helps (``A_i0 <= 0``) count, in the soft problem
+    (fixed steering), only the violation that braking down to the acceleration of ``floor`` removes: the violation
+    ``max(0, b'_i - A_i u)`` with ``b'_i = b_i - max(0, b_i - A_i floor)`` is, up to the constant ``max(0, b_i - A_i
+    floor)``, that of ``u`` with its acceleration read as ``max(a, a_floor)``. Braking harder than ``a_floor`` buys
+    nothing on these rows; a row met at ``floor`` keeps its ``b_i``.
+
+    :param matrix: rows, shape (n, 2), ``A_i0 <= 0``
+    :param rhs: right-hand sides, shape (n,)
+    :param floor: ``(a_floor, tan(delta_f))`` with the soft problem's steering
+    """
+    return rhs - np.maximum(rhs - matrix @ floor, 0.0)
 
 
 def least_violation_steering(
@@ -320,10 +338,15 @@ class InfeasibilityLadder:
         # leave the road.
         steering = self._road_steering(problem, plain, log)
         soft_low, soft_high = np.array([low[0], steering]), np.array([target[0], steering])
-        # the lane-corridor rows are left to the steering: braking for a drift within the road only slows the ego
-        # where it stands, inside the box in the foes' lanes (census, docs/safety_filter.md "Collision census")
-        ahead = (linear.matrix[:, 0] <= 0.0) & ~problem.lane
-        soft_matrix, soft_rhs = linear.matrix[ahead], plain[ahead]
+        # the lane-corridor rows count only for braking down to CORRIDOR_BRAKING_SPEED (at the end of the step), and
+        # not at all below it: braking for a drift within the road at low speed only slows the ego where it stands,
+        # inside the box in the foes' lanes (census seed 777014), while at speed in a turn it is the drift's remedy
+        floor = np.array([(CORRIDOR_BRAKING_SPEED - problem.speed) / problem.dt, steering])
+        lane = problem.lane if floor[0] < target[0] else np.zeros_like(problem.lane)
+        soft_rhs = plain.copy()
+        soft_rhs[lane] = braking_floor_rhs(linear.matrix[lane], plain[lane], floor)
+        ahead = (linear.matrix[:, 0] <= 0.0) & (~problem.lane | lane)
+        soft_matrix, soft_rhs = linear.matrix[ahead], soft_rhs[ahead]
         # rows violated (or satisfied) everywhere in that box only add a constant to the soft objective beyond these
         # bounds: clipping b there leaves the optimum unchanged and keeps the solver's data well scaled
         reach_low = np.sum(np.minimum(soft_matrix * soft_low, soft_matrix * soft_high), axis=1)
