@@ -41,8 +41,8 @@ EPISODE_DIGESTS = {
 }
 # torch CPU kernel capability -> case -> digest
 TRAINING_DIGESTS = {
-    "AVX2": {"usdc-attention-filter": "35921936c2488768", "dsac-mlp": "28e93efb2fe9777f"},
-    "AVX512": {"usdc-attention-filter": "2182fe2caf0ec2fd", "dsac-mlp": "28e93efb2fe9777f"},
+    "AVX2": {"usdc-attention-filter": "a36904a1a4e99d07", "dsac-mlp": "28e93efb2fe9777f"},
+    "AVX512": {"usdc-attention-filter": "b3835ff197c4860d", "dsac-mlp": "28e93efb2fe9777f"},
 }
 TRAINING_CASES = ("usdc-attention-filter", "dsac-mlp")
 

@@ -11,11 +11,13 @@ returned because a solve failed):
    exact condition is passed over.
 3. ``"relaxed"``: the same with the plain TTCBF margin ``W(0) = Gamma * dt^3`` (skipped when ``W(sigma_JU) = W(0)``).
 4. ``"soft"``: no input meets every row, so only slow down: ``min 1/2 |u - u_RL|^2 + rho * sum(s)`` with an L1
-   slack ``s >= 0`` on every normalised row that braking does not make worse (``A_i0 <= 0``; margin ``W(0)``) except
-   the lane-corridor rows (their drift is the steering's to correct: braking for it crawls the ego through the box),
-   the acceleration between ``a_min`` and that of ``u_RL`` and the steering fixed: that of ``u_RL`` if the clipped
-   ``u_RL`` meets the road rows, else the solution of the hard QP of the road rows alone (the nearest steering,
-   within the lateral-acceleration limits, that keeps the ego on the road; u_RL's if that QP fails). Solved exactly
+   slack ``s >= 0`` on every normalised row that braking does not make worse (``A_i0 <= 0``; margin ``W(0)``), the
+   lane-corridor rows only for braking down to :data:`CORRIDOR_BRAKING_SPEED` at the end of the step
+   (:func:`braking_floor_rhs`; below it their drift is the steering's to correct: braking for it crawled the ego
+   through the box), the acceleration between ``a_min`` and that of ``u_RL`` and the steering fixed: that of
+   ``u_RL`` if the clipped ``u_RL`` meets the road rows, else the solution of the hard QP of the road rows alone
+   (the nearest steering, within the lateral-acceleration limits, that keeps the ego on the road; u_RL's if that QP
+   fails). Solved exactly
    in one variable for ``"fast"`` and ``"daqp"`` (:class:`~sb3_usdc.safety.qp.ExactSoftQP`), by the cvxpy problem
    (Clarabel) for ``"cvxpy"``. The solution is accepted only if its soft objective is no worse than that of the two ends of its
    acceleration range (a certificate against solvers that report success with a wrong point), and replaced by an
