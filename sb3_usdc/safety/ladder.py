@@ -11,11 +11,13 @@ returned because a solve failed):
    exact condition is passed over.
 3. ``"relaxed"``: the same with the plain TTCBF margin ``W(0) = Gamma * dt^3`` (skipped when ``W(sigma_JU) = W(0)``).
 4. ``"soft"``: no input meets every row, so only slow down: ``min 1/2 |u - u_RL|^2 + rho * sum(s)`` with an L1
-   slack ``s >= 0`` on every normalised row that braking does not make worse (``A_i0 <= 0``; margin ``W(0)``) except
-   the lane-corridor rows (their drift is the steering's to correct: braking for it crawls the ego through the box),
-   the acceleration between ``a_min`` and that of ``u_RL`` and the steering fixed: that of ``u_RL`` if the clipped
-   ``u_RL`` meets the road rows, else the solution of the hard QP of the road rows alone (the nearest steering,
-   within the lateral-acceleration limits, that keeps the ego on the road; u_RL's if that QP fails). Solved exactly
+   slack ``s >= 0`` on every normalised row that braking does not make worse (``A_i0 <= 0``; margin ``W(0)``), the
+   lane-corridor rows only for braking down to :data:`CORRIDOR_BRAKING_SPEED` at the end of the step
+   (:func:`braking_floor_rhs`; below it their drift is the steering's to correct: braking for it crawled the ego
+   through the box), the acceleration between ``a_min`` and that of ``u_RL`` and the steering fixed: that of
+   ``u_RL`` if the clipped ``u_RL`` meets the road rows, else the solution of the hard QP of the road rows alone
+   (the nearest steering, within the lateral-acceleration limits, that keeps the ego on the road; u_RL's if that QP
+   fails). Solved exactly
    in one variable for ``"fast"`` and ``"daqp"`` (:class:`~sb3_usdc.safety.qp.ExactSoftQP`), by the cvxpy problem
    (Clarabel) for ``"cvxpy"``. The solution is accepted only if its soft objective is no worse than that of the two ends of its
    acceleration range (a certificate against solvers that report success with a wrong point), and replaced by an
@@ -64,6 +66,24 @@ SOFT_STEERINGS = ("road", "rl")
 STAGES = ("none", "hard", "relaxed", "soft", "emergency")
 LEAST_VIOLATION_SPEED = 1.0
 """Speed (m/s) from which the soft stage steers to break the road rows least where no steering meets them."""
+CORRIDOR_BRAKING_SPEED = 5.0
+"""Speed (m/s) down to which the soft stage brakes for a lane-corridor row (:func:`braking_floor_rhs`): twice the
+2.5 m/s at which braking for the corridor crawled the ego through the box (census seed 777014)."""
+
+
+def braking_floor_rhs(matrix: np.ndarray, rhs: np.ndarray, floor: np.ndarray) -> np.ndarray:
+    """
+    The right-hand sides with which rows ``A u >= b`` that braking helps (``A_i0 <= 0``) count, in the soft problem
+    (fixed steering), only the violation that braking down to the acceleration of ``floor`` removes: the violation
+    ``max(0, b'_i - A_i u)`` with ``b'_i = b_i - max(0, b_i - A_i floor)`` is, up to the constant ``max(0, b_i - A_i
+    floor)``, that of ``u`` with its acceleration read as ``max(a, a_floor)``. Braking harder than ``a_floor`` buys
+    nothing on these rows; a row met at ``floor`` keeps its ``b_i``.
+
+    :param matrix: rows, shape (n, 2), ``A_i0 <= 0``
+    :param rhs: right-hand sides, shape (n,)
+    :param floor: ``(a_floor, tan(delta_f))`` with the soft problem's steering
+    """
+    return rhs - np.maximum(rhs - matrix @ floor, 0.0)
 
 
 def least_violation_steering(
@@ -320,10 +340,15 @@ class InfeasibilityLadder:
         # leave the road.
         steering = self._road_steering(problem, plain, log)
         soft_low, soft_high = np.array([low[0], steering]), np.array([target[0], steering])
-        # the lane-corridor rows are left to the steering: braking for a drift within the road only slows the ego
-        # where it stands, inside the box in the foes' lanes (census, docs/safety_filter.md "Collision census")
-        ahead = (linear.matrix[:, 0] <= 0.0) & ~problem.lane
-        soft_matrix, soft_rhs = linear.matrix[ahead], plain[ahead]
+        # the lane-corridor rows count only for braking down to CORRIDOR_BRAKING_SPEED (at the end of the step), and
+        # not at all below it: braking for a drift within the road at low speed only slows the ego where it stands,
+        # inside the box in the foes' lanes (census seed 777014), while at speed in a turn it is the drift's remedy
+        floor = np.array([(CORRIDOR_BRAKING_SPEED - problem.speed) / problem.dt, steering])
+        lane = problem.lane if floor[0] < target[0] else np.zeros_like(problem.lane)
+        soft_rhs = plain.copy()
+        soft_rhs[lane] = braking_floor_rhs(linear.matrix[lane], plain[lane], floor)
+        ahead = (linear.matrix[:, 0] <= 0.0) & (~problem.lane | lane)
+        soft_matrix, soft_rhs = linear.matrix[ahead], soft_rhs[ahead]
         # rows violated (or satisfied) everywhere in that box only add a constant to the soft objective beyond these
         # bounds: clipping b there leaves the optimum unchanged and keeps the solver's data well scaled
         reach_low = np.sum(np.minimum(soft_matrix * soft_low, soft_matrix * soft_high), axis=1)
