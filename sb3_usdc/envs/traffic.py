@@ -5,7 +5,9 @@ Per simulation frame, :class:`JunctionTraffic` (owned by the road) computes for 
 nearest thing ahead of it on its own route:
 
 * **Path obstacles**: any vehicle (the ego included, stopped or moving, anywhere) one of whose three circles lies on
-  the vehicle's path ahead (centre-line distance below :data:`PATH_HALF_WIDTH`), with its speed along the path; and,
+  the vehicle's path ahead (centre-line distance below :data:`PATH_HALF_WIDTH`; for the ego's circles, plus the
+  route's :meth:`~sb3_usdc.envs.junction.RoutePath.tracking_margin` in and after a turn, where the vehicle itself
+  strays from the centre line), with its speed along the path; and,
   for vehicles already inside the box, the same test on their circles predicted at constant velocity for
   :data:`PREDICTION_TIMES` ("about to occupy"), as stopped obstacles. When two vehicles block each other, the one that
   would reach the other later yields.
@@ -124,13 +126,15 @@ def path_obstacles(
     predicted: np.ndarray,
     predicted_arcs: np.ndarray,
     predicted_laterals: np.ndarray,
+    widened: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """
     What of each vehicle lies ahead on a path: the gap to it and its speed along the path.
 
     A vehicle is in the way when one of its circles has its centre within :data:`PATH_HALF_WIDTH` of the path ahead
-    of ``arc``; vehicles flagged in ``predicted`` that are not in the way now are also tested at their constant-velocity
-    positions (:func:`predicted_circles`) and count as stopped obstacles there ("about to occupy").
+    of ``arc`` (plus the path's tracking margin there for the vehicles flagged in ``widened``); vehicles flagged in
+    ``predicted`` that are not in the way now are also tested at their constant-velocity positions
+    (:func:`predicted_circles`) and count as stopped obstacles there ("about to occupy").
 
     :param path: the path
     :param arc: arc length of the centre of the vehicle that drives along ``path`` (m)
@@ -140,18 +144,28 @@ def path_obstacles(
     :param predicted: which vehicles were predicted, shape (n,)
     :param predicted_arcs: projections of the predicted circles of those vehicles, shape (T, predicted.sum(), 3)
     :param predicted_laterals: their distances from the path, same shape
+    :param widened: which vehicles are tested against the path widened by its
+        :meth:`~sb3_usdc.envs.junction.RoutePath.tracking_margin` (the ego: the driver of ``path`` strays from it in a
+        turn), shape (n,); None: none
     :return: gaps from the front bumper (m; inf where not in the way) and speeds along the path (m/s, >= 0), shapes (n,)
     """
     front = arc + Vehicle.LENGTH / 2
     gaps, speeds = np.full(len(circle_arcs), np.inf), np.zeros(len(circle_arcs))
-    on_path = (circle_laterals < PATH_HALF_WIDTH) & (circle_arcs > arc)
+    half_width = np.full(circle_arcs.shape, PATH_HALF_WIDTH)
+    if widened is not None and widened.any() and path.turning:
+        half_width[widened] += path.tracking_margin(circle_arcs[widened])
+    on_path = (circle_laterals < half_width) & (circle_arcs > arc)
     hit = on_path.any(axis=1)
     if hit.any():
         first = np.where(on_path, circle_arcs, np.inf).min(axis=1)[hit]
         gaps[hit] = first - CIRCLE_RADIUS - front
         speeds[hit] = np.maximum(np.einsum("kj,kj->k", velocities[hit], path.tangent_at(first)), 0.0)
     if predicted_arcs.size:
-        on_future = (predicted_laterals < PATH_HALF_WIDTH) & (predicted_arcs > arc)
+        future_width = np.full(predicted_arcs.shape, PATH_HALF_WIDTH)
+        if widened is not None and path.turning:
+            flagged = widened[predicted]
+            future_width[:, flagged] += path.tracking_margin(predicted_arcs[:, flagged])
+        on_future = (predicted_laterals < future_width) & (predicted_arcs > arc)
         future_gaps = np.where(on_future, predicted_arcs - CIRCLE_RADIUS - front, np.inf).min(axis=(0, 2))
         rows = np.flatnonzero(predicted)
         free = ~hit[rows]
@@ -346,6 +360,7 @@ class JunctionTraffic:
                 predicted,
                 future_arcs[row].reshape(shape),
                 future_laterals[row].reshape(shape),
+                widened=~is_commanded,
             )
             gaps[i, i] = np.inf
         # Reaction time to the ego: drivers respond to one another at once (the junction model coordinates them), to an
