@@ -7,10 +7,18 @@ from highway_env.vehicle.objects import Obstacle
 
 from sb3_usdc.envs import ENV_ID, register_envs
 from sb3_usdc.envs.drivers import LaneFollower, RuleBasedExpert
-from sb3_usdc.envs.junction import JunctionMap
+from sb3_usdc.envs.junction import TURN_SETTLE_DISTANCE, TURN_TRACKING_MARGIN, JunctionMap
 from sb3_usdc.envs.perception import YAW_RATE_TOLERANCE, YawTracker, clears_path, curvature, route_candidates
 from sb3_usdc.envs.road import make_network, route_for
-from sb3_usdc.envs.traffic import JunctionIDMVehicle, foe_occupancy, idm_acceleration, zone_conflict
+from sb3_usdc.envs.traffic import (
+    PATH_HALF_WIDTH,
+    PREDICTION_TIMES,
+    JunctionIDMVehicle,
+    foe_occupancy,
+    idm_acceleration,
+    path_obstacles,
+    zone_conflict,
+)
 
 
 def make_env(**config) -> gym.Env:
@@ -61,6 +69,29 @@ def test_conflict_zones(junction):
         tuple(route_for(0, "left", 0)),
         tuple(route_for(0, "straight", 0)),
     }
+
+
+def test_tracking_margin_covers_a_turn_and_its_exit_only(junction):
+    left, straight = junction.paths[tuple(route_for(3, "left", 0))], junction.paths[tuple(route_for(3, "straight", 0))]
+    assert left.turning and not straight.turning
+    arcs = np.array([left.box_entry - 0.1, left.box_entry, left.box_exit, left.box_exit + TURN_SETTLE_DISTANCE, 1e3])
+    assert left.tracking_margin(arcs).tolist() == [0.0, TURN_TRACKING_MARGIN, TURN_TRACKING_MARGIN, TURN_TRACKING_MARGIN, 0.0]
+    assert straight.tracking_margin(arcs).tolist() == [0.0] * 5
+
+
+def test_a_circle_beside_a_turning_route_is_in_the_way_only_of_a_widened_test(junction):
+    """A stopped circle 2.54 m from a left turn's centre line in the box (session 10's miss by 4 cm): an obstacle for
+    the widened test (the ego), none for the plain one; beside a straight route no widening applies."""
+    empty = np.zeros((len(PREDICTION_TIMES), 0, 3))
+    for route, expected in ((route_for(3, "left", 0), 1), (route_for(3, "straight", 0), 0)):
+        path = junction.paths[tuple(route)]
+        arc = 0.5 * (path.box_entry + path.box_exit)
+        arcs, laterals = np.full((1, 3), arc + 10.0), np.full((1, 3), PATH_HALF_WIDTH + 0.04)
+        args = (path, arc, arcs, laterals, np.zeros((1, 2)), np.zeros(1, dtype=bool), empty, empty)
+        plain, _ = path_obstacles(*args)
+        widened, _ = path_obstacles(*args, widened=np.ones(1, dtype=bool))
+        assert np.isinf(plain[0])
+        assert np.isfinite(widened[0]) == bool(expected)
 
 
 def test_zone_conflict_timing(junction):
@@ -380,6 +411,19 @@ def test_lane_follower_stops_at_a_lateral_offset(offset):
     assert lateral[0] == pytest.approx(offset, abs=0.25) and arc[0] == pytest.approx(follower.stop_at, abs=0.5)
     with pytest.raises(ValueError, match="lateral_offset"):
         LaneFollower(env, lateral_offset=float("nan"))
+
+
+@pytest.mark.parametrize("seed", [20082, 20146])
+def test_traffic_does_not_drive_into_an_ego_standing_beside_a_turning_route(seed):
+    """The ``stops`` census hits of session 11: the ego stands 1.5 m into the box, 0.75 m right of its left-turn
+    route; a left turner of arm 3, straying 0.5 m from its own route in the curve, drove into it (the 2.5 m path test
+    missed the ego's circle at 2.69 m). The turning route's tracking margin makes it stop."""
+    env = make_env(task="left", policy_frequency=10)
+    follower = LaneFollower(env, lateral_offset=-0.75)
+    env.reset(seed=seed)
+    follower.stop_at = follower.path.box_entry + 1.5
+    info = run(env, follower, seed=seed)
+    assert not info["crashed"] and info["frozen"]
 
 
 def test_return_ordering_success_frozen_collision():
