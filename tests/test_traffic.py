@@ -7,7 +7,7 @@ from highway_env.vehicle.objects import Obstacle
 
 from sb3_usdc.envs import ENV_ID, register_envs
 from sb3_usdc.envs.drivers import LaneFollower, RuleBasedExpert
-from sb3_usdc.envs.junction import TURN_SETTLE_DISTANCE, TURN_TRACKING_MARGIN, JunctionMap
+from sb3_usdc.envs.junction import TURN_TRACKING_MARGIN, JunctionMap
 from sb3_usdc.envs.perception import YAW_RATE_TOLERANCE, YawTracker, clears_path, curvature, route_candidates
 from sb3_usdc.envs.road import make_network, route_for
 from sb3_usdc.envs.traffic import (
@@ -71,12 +71,12 @@ def test_conflict_zones(junction):
     }
 
 
-def test_tracking_margin_covers_a_turn_and_its_exit_only(junction):
+def test_tracking_margin_covers_the_box_of_a_turn_only(junction):
     left, straight = junction.paths[tuple(route_for(3, "left", 0))], junction.paths[tuple(route_for(3, "straight", 0))]
     assert left.turning and not straight.turning
-    arcs = np.array([left.box_entry - 0.1, left.box_entry, left.box_exit, left.box_exit + TURN_SETTLE_DISTANCE, 1e3])
-    assert left.tracking_margin(arcs).tolist() == [0.0, TURN_TRACKING_MARGIN, TURN_TRACKING_MARGIN, TURN_TRACKING_MARGIN, 0.0]
-    assert straight.tracking_margin(arcs).tolist() == [0.0] * 5
+    arcs = np.array([left.box_entry - 0.1, left.box_entry, left.box_exit, left.box_exit + 0.1])
+    assert left.tracking_margin(arcs).tolist() == [0.0, TURN_TRACKING_MARGIN, TURN_TRACKING_MARGIN, 0.0]
+    assert straight.tracking_margin(arcs).tolist() == [0.0] * 4
 
 
 def test_a_circle_beside_a_turning_route_is_in_the_way_only_of_a_widened_test(junction):

@@ -30,12 +30,9 @@ OFFSET_STEP = 0.25
 """Lateral offsets of :meth:`JunctionMap.first_conflict` are rounded to this (m)."""
 
 TURN_TRACKING_MARGIN = 1.1
-"""How far a surrounding vehicle's circles stray from a turning route's centre line, from its box entry to
-:data:`TURN_SETTLE_DISTANCE` past its box exit (m): highway-env's lane-keeping controller lags in the curve and
-settles after it (measured: at most 1.06 m in the box, 0.88 m in the first 15 m of the exit lane, 0.25 m before the
-box; straight routes 0.06 m; ``docs/environment.md``, "Traffic")."""
-TURN_SETTLE_DISTANCE = 15.0
-"""Length of the exit lane over which that straying settles (m)."""
+"""How far a surrounding vehicle's circles stray from a turning route's centre line inside the box (m): highway-env's
+lane-keeping controller cuts the curve (measured: at most 1.06 m in the box; 0.25 m before it, 0.88 m in the first
+15 m of the exit lane, 0.06 m on straight routes; ``docs/environment.md``, "Traffic")."""
 
 POLYLINE_STEP = 0.5
 """Sampling of the reference lines (m)."""
@@ -74,7 +71,7 @@ class RoutePath(Polyline):
     def tracking_margin(self, arcs: np.ndarray) -> np.ndarray:
         """
         How far a vehicle driving this route may stray from its centre line at ``arcs`` (m): :data:`TURN_TRACKING_MARGIN`
-        from the box entry to :data:`TURN_SETTLE_DISTANCE` past the box exit of a turning route, 0 elsewhere.
+        inside the box of a turning route, 0 elsewhere.
 
         :param arcs: arc lengths along the route (m), any shape
         :return: margins, the shape of ``arcs``
@@ -82,8 +79,7 @@ class RoutePath(Polyline):
         arcs = np.asarray(arcs, dtype=np.float64)
         if not self.turning:
             return np.zeros_like(arcs)
-        inside = (arcs >= self.box_entry) & (arcs <= self.box_exit + TURN_SETTLE_DISTANCE)
-        return np.where(inside, TURN_TRACKING_MARGIN, 0.0)
+        return np.where((arcs >= self.box_entry) & (arcs <= self.box_exit), TURN_TRACKING_MARGIN, 0.0)
 
 
 class ReferenceLine(Polyline):
