@@ -6,7 +6,7 @@ nearest thing ahead of it on its own route:
 
 * **Path obstacles**: any vehicle (the ego included, stopped or moving, anywhere) one of whose three circles lies on
   the vehicle's path ahead (centre-line distance below :data:`PATH_HALF_WIDTH`; for the ego's circles, plus the
-  route's :meth:`~sb3_usdc.envs.junction.RoutePath.tracking_margin` in and after a turn, where the vehicle itself
+  route's :meth:`~sb3_usdc.envs.junction.RoutePath.tracking_margin` inside the box of a turn, where the vehicle itself
   strays from the centre line), with its speed along the path; and,
   for vehicles already inside the box, the same test on their circles predicted at constant velocity for
   :data:`PREDICTION_TIMES` ("about to occupy"), as stopped obstacles. When two vehicles block each other, the one that
