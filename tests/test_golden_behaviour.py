@@ -29,20 +29,20 @@ EPISODE_DIGESTS = {
     ("expert", "left", "off"): "96e8f20949f0aeed",
     ("expert", "straight", "off"): "7d37b6d8ef0cbe14",
     ("expert", "right", "off"): "d4fcabc695a624f4",
-    ("model", "left", "off"): "8fe9edc5b059bc2f",
+    ("model", "left", "off"): "cb0807575b386a80",
     ("model", "straight", "off"): "dbaa9dfc55313854",
     ("model", "right", "off"): "74275cd984c06192",
-    ("model", "left", "usdc"): "f2123d50b2a44efa",
+    ("model", "left", "usdc"): "0e0a594c03ea2f23",
     ("model", "straight", "usdc"): "ee455434e67e2d0c",
     ("model", "right", "usdc"): "9c7b1e86b83f6599",
-    ("model", "left", "direct"): "75db86a9343d6c84",
+    ("model", "left", "direct"): "3806ebc49701d445",
     ("model", "straight", "direct"): "8db852c0038ec3c3",
     ("model", "right", "direct"): "89dcb8beb4e51c7d",
 }
 # torch CPU kernel capability -> case -> digest
 TRAINING_DIGESTS = {
-    "AVX2": {"usdc-attention-filter": "3df6d890f94a0059", "dsac-mlp": "8efb44b5b1754eba"},
-    "AVX512": {"usdc-attention-filter": "45e71b4786debe03", "dsac-mlp": "8efb44b5b1754eba"},
+    "AVX2": {"usdc-attention-filter": "3c07ac78489d5e74", "dsac-mlp": "28e93efb2fe9777f"},
+    "AVX512": {"usdc-attention-filter": "848ed423bd84e931", "dsac-mlp": "28e93efb2fe9777f"},
 }
 TRAINING_CASES = ("usdc-attention-filter", "dsac-mlp")
 
