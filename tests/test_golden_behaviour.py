@@ -29,7 +29,7 @@ EPISODE_DIGESTS = {
     ("expert", "left", "off"): "96e8f20949f0aeed",
     ("expert", "straight", "off"): "7d37b6d8ef0cbe14",
     ("expert", "right", "off"): "d4fcabc695a624f4",
-    ("model", "left", "off"): "cb0807575b386a80",
+    ("model", "left", "off"): "c273484bac7c4a7e",
     ("model", "straight", "off"): "dbaa9dfc55313854",
     ("model", "right", "off"): "74275cd984c06192",
     ("model", "left", "usdc"): "0e0a594c03ea2f23",

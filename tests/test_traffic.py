@@ -71,12 +71,12 @@ def test_conflict_zones(junction):
     }
 
 
-def test_tracking_margin_covers_the_box_of_a_turn_only(junction):
+def test_in_turn_is_the_box_part_of_a_turning_route(junction):
     left, straight = junction.paths[tuple(route_for(3, "left", 0))], junction.paths[tuple(route_for(3, "straight", 0))]
     assert left.turning and not straight.turning
     arcs = np.array([left.box_entry - 0.1, left.box_entry, left.box_exit, left.box_exit + 0.1])
-    assert left.tracking_margin(arcs).tolist() == [0.0, TURN_TRACKING_MARGIN, TURN_TRACKING_MARGIN, 0.0]
-    assert straight.tracking_margin(arcs).tolist() == [0.0] * 4
+    assert left.in_turn(arcs).tolist() == [False, True, True, False]
+    assert straight.in_turn(arcs).tolist() == [False] * 4
 
 
 def test_a_circle_beside_a_turning_route_is_in_the_way_only_of_a_widened_test(junction):
@@ -89,8 +89,9 @@ def test_a_circle_beside_a_turning_route_is_in_the_way_only_of_a_widened_test(ju
         arcs, laterals = np.full((1, 3), arc + 10.0), np.full((1, 3), PATH_HALF_WIDTH + 0.04)
         args = (path, arc, arcs, laterals, np.zeros((1, 2)), np.zeros(1, dtype=bool), empty, empty)
         plain, _ = path_obstacles(*args)
-        widened, _ = path_obstacles(*args, widened=np.ones(1, dtype=bool))
-        assert np.isinf(plain[0])
+        unset, _ = path_obstacles(*args, widened=np.ones(1, dtype=bool))
+        widened, _ = path_obstacles(*args, widened=np.ones(1, dtype=bool), turn_margin=TURN_TRACKING_MARGIN)
+        assert np.isinf(plain[0]) and np.isinf(unset[0])
         assert np.isfinite(widened[0]) == bool(expected)
 
 
@@ -414,16 +415,21 @@ def test_lane_follower_stops_at_a_lateral_offset(offset):
 
 
 @pytest.mark.parametrize("seed", [20082, 20146])
-def test_traffic_does_not_drive_into_an_ego_standing_beside_a_turning_route(seed):
+@pytest.mark.parametrize("margin", [0.0, TURN_TRACKING_MARGIN])
+def test_a_turning_car_stops_for_an_ego_beside_its_route_with_the_tracking_margin(seed, margin):
     """The ``stops`` census hits of session 11: the ego stands 1.5 m into the box, 0.75 m right of its left-turn
-    route; a left turner of arm 3, straying 0.5 m from its own route in the curve, drove into it (the 2.5 m path test
-    missed the ego's circle at 2.69 m). The turning route's tracking margin makes it stop."""
-    env = make_env(task="left", policy_frequency=10)
+    route; a left turner of arm 3, straying 0.5 m from its own route in the curve, drives into it by default (the
+    2.5 m path test misses the ego's circle at 2.69 m) and stops with ``turn_tracking_margin`` 1.1 m."""
+    env = make_env(task="left", policy_frequency=10, turn_tracking_margin=margin)
     follower = LaneFollower(env, lateral_offset=-0.75)
     env.reset(seed=seed)
     follower.stop_at = follower.path.box_entry + 1.5
     info = run(env, follower, seed=seed)
-    assert not info["crashed"] and info["frozen"]
+    assert info["crashed"] == (margin == 0.0)
+    if margin:
+        assert info["frozen"]
+    with pytest.raises(ValueError, match="turn_tracking_margin"):
+        make_env(turn_tracking_margin=-1.0).reset(seed=0)
 
 
 def test_return_ordering_success_frozen_collision():

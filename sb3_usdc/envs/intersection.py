@@ -85,6 +85,7 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
                 "crash_clear_time": 2.0,  # [s] crashed surrounding vehicles leave the road after this time
                 "yielding_share": 1.0,  # share of surrounding vehicles that give way at all ("junction" traffic)
                 "major_road": "crossing",  # the road with the right of way: "crossing", "ego" or "none" (road.MAJOR_ROADS)
+                "turn_tracking_margin": 0.0,  # widening of a turning car's path test for the ego in the box [m] (traffic)
                 "ego_dynamics": "kinematic",  # E23, or "dynamic" for highway-env's BicycleVehicle
                 "ego_speed_range": [5.0, 9.0],  # [m/s]
                 "ego_longitudinal_range": [60.0, 80.0],  # [m] along the 100 m incoming lane
@@ -194,6 +195,10 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
         for key in ("acceleration_range", "steering_range"):
             if not config[key][0] < config[key][1]:
                 raise ValueError(f"{key} must not be empty, got {config[key]!r}")
+        margin = config["turn_tracking_margin"]
+        number = isinstance(margin, int | float | np.integer | np.floating) and not isinstance(margin, bool)
+        if not (number and 0.0 <= margin < np.inf):
+            raise ValueError(f"turn_tracking_margin must be a finite number of metres >= 0, got {margin!r}")
         for key in ("spawn_probability", "initial_exit_share", "yielding_share"):
             if not 0.0 <= config[key] <= 1.0:
                 raise ValueError(f"{key} must be in [0, 1], got {config[key]!r}")
@@ -266,7 +271,11 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
             record_history=self.config["show_trajectories"],
             neighbour_vehicles_connected_lanes=self.config["neighbour_vehicles_connected_lanes"],
             yield_horizon=self.config["yield_horizon"],
-            traffic=JunctionTraffic(self.junction, 1.0 / self.config["simulation_frequency"])
+            traffic=JunctionTraffic(
+                self.junction,
+                1.0 / self.config["simulation_frequency"],
+                turn_margin=float(self.config["turn_tracking_margin"]),
+            )
             if self.config["traffic_model"] == "junction"
             else None,
         )

@@ -32,7 +32,8 @@ OFFSET_STEP = 0.25
 TURN_TRACKING_MARGIN = 1.1
 """How far a surrounding vehicle's circles stray from a turning route's centre line inside the box (m): highway-env's
 lane-keeping controller cuts the curve (measured: at most 1.06 m in the box; 0.25 m before it, 0.88 m in the first
-15 m of the exit lane, 0.06 m on straight routes; ``docs/environment.md``, "Traffic")."""
+15 m of the exit lane, 0.06 m on straight routes; ``docs/environment.md``, "Traffic"). The value of the config key
+``turn_tracking_margin`` that covers it (default 0: off)."""
 
 POLYLINE_STEP = 0.5
 """Sampling of the reference lines (m)."""
@@ -68,18 +69,17 @@ class RoutePath(Polyline):
         self.turning = isinstance(network.get_lane(route[1]), CircularLane)
         """Whether the route turns (its box lane is a curve)."""
 
-    def tracking_margin(self, arcs: np.ndarray) -> np.ndarray:
+    def in_turn(self, arcs: np.ndarray) -> np.ndarray:
         """
-        How far a vehicle driving this route may stray from its centre line at ``arcs`` (m): :data:`TURN_TRACKING_MARGIN`
-        inside the box of a turning route, 0 elsewhere.
+        Which of ``arcs`` lie inside the box of a turning route (all False on a straight route).
 
         :param arcs: arc lengths along the route (m), any shape
-        :return: margins, the shape of ``arcs``
+        :return: boolean mask, the shape of ``arcs``
         """
         arcs = np.asarray(arcs, dtype=np.float64)
         if not self.turning:
-            return np.zeros_like(arcs)
-        return np.where((arcs >= self.box_entry) & (arcs <= self.box_exit), TURN_TRACKING_MARGIN, 0.0)
+            return np.zeros(arcs.shape, dtype=bool)
+        return (arcs >= self.box_entry) & (arcs <= self.box_exit)
 
 
 class ReferenceLine(Polyline):

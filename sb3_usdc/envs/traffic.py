@@ -5,9 +5,9 @@ Per simulation frame, :class:`JunctionTraffic` (owned by the road) computes for 
 nearest thing ahead of it on its own route:
 
 * **Path obstacles**: any vehicle (the ego included, stopped or moving, anywhere) one of whose three circles lies on
-  the vehicle's path ahead (centre-line distance below :data:`PATH_HALF_WIDTH`; for the ego's circles, plus the
-  route's :meth:`~sb3_usdc.envs.junction.RoutePath.tracking_margin` inside the box of a turn, where the vehicle itself
-  strays from the centre line), with its speed along the path; and,
+  the vehicle's path ahead (centre-line distance below :data:`PATH_HALF_WIDTH`; for the ego's circles, optionally
+  plus ``turn_margin`` inside the box of a turning route, where the vehicle itself strays from the centre line), with
+  its speed along the path; and,
   for vehicles already inside the box, the same test on their circles predicted at constant velocity for
   :data:`PREDICTION_TIMES` ("about to occupy"), as stopped obstacles. When two vehicles block each other, the one that
   would reach the other later yields.
@@ -127,14 +127,15 @@ def path_obstacles(
     predicted_arcs: np.ndarray,
     predicted_laterals: np.ndarray,
     widened: np.ndarray | None = None,
+    turn_margin: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """
     What of each vehicle lies ahead on a path: the gap to it and its speed along the path.
 
     A vehicle is in the way when one of its circles has its centre within :data:`PATH_HALF_WIDTH` of the path ahead
-    of ``arc`` (plus the path's tracking margin there for the vehicles flagged in ``widened``); vehicles flagged in
-    ``predicted`` that are not in the way now are also tested at their constant-velocity positions
-    (:func:`predicted_circles`) and count as stopped obstacles there ("about to occupy").
+    of ``arc`` (plus ``turn_margin`` inside the box of a turning path for the vehicles flagged in ``widened``);
+    vehicles flagged in ``predicted`` that are not in the way now are also tested at their constant-velocity
+    positions (:func:`predicted_circles`) and count as stopped obstacles there ("about to occupy").
 
     :param path: the path
     :param arc: arc length of the centre of the vehicle that drives along ``path`` (m)
@@ -144,16 +145,18 @@ def path_obstacles(
     :param predicted: which vehicles were predicted, shape (n,)
     :param predicted_arcs: projections of the predicted circles of those vehicles, shape (T, predicted.sum(), 3)
     :param predicted_laterals: their distances from the path, same shape
-    :param widened: which vehicles are tested against the path widened by its
-        :meth:`~sb3_usdc.envs.junction.RoutePath.tracking_margin` (the ego: the driver of ``path`` strays from it in a
-        turn), shape (n,); None: none
+    :param widened: which vehicles are tested against the path widened by ``turn_margin`` inside the box of a turning
+        path (the ego: the driver of ``path`` strays from it in a turn), shape (n,); None: none
+    :param turn_margin: that widening (m; :data:`~sb3_usdc.envs.junction.TURN_TRACKING_MARGIN` covers the measured
+        straying; 0: none)
     :return: gaps from the front bumper (m; inf where not in the way) and speeds along the path (m/s, >= 0), shapes (n,)
     """
     front = arc + Vehicle.LENGTH / 2
     gaps, speeds = np.full(len(circle_arcs), np.inf), np.zeros(len(circle_arcs))
+    widen = turn_margin > 0.0 and widened is not None and widened.any() and path.turning
     half_width = np.full(circle_arcs.shape, PATH_HALF_WIDTH)
-    if widened is not None and widened.any() and path.turning:
-        half_width[widened] += path.tracking_margin(circle_arcs[widened])
+    if widen:
+        half_width[widened] += turn_margin * path.in_turn(circle_arcs[widened])
     on_path = (circle_laterals < half_width) & (circle_arcs > arc)
     hit = on_path.any(axis=1)
     if hit.any():
@@ -162,9 +165,9 @@ def path_obstacles(
         speeds[hit] = np.maximum(np.einsum("kj,kj->k", velocities[hit], path.tangent_at(first)), 0.0)
     if predicted_arcs.size:
         future_width = np.full(predicted_arcs.shape, PATH_HALF_WIDTH)
-        if widened is not None and path.turning:
+        if widen:
             flagged = widened[predicted]
-            future_width[:, flagged] += path.tracking_margin(predicted_arcs[:, flagged])
+            future_width[:, flagged] += turn_margin * path.in_turn(predicted_arcs[:, flagged])
         on_future = (predicted_laterals < future_width) & (predicted_arcs > arc)
         future_gaps = np.where(on_future, predicted_arcs - CIRCLE_RADIUS - front, np.inf).min(axis=(0, 2))
         rows = np.flatnonzero(predicted)
@@ -286,10 +289,15 @@ class JunctionTraffic:
     :param junction: the junction map of the road network
     :param frame_duration: duration of one simulation frame, between two :meth:`update` calls (s)
     :param reaction_time: how long the ego must have been in a vehicle's way before that vehicle reacts (s)
+    :param turn_margin: widening of a turning route's path test for the ego's circles inside the box (m, >= 0; config
+        ``turn_tracking_margin``)
     """
 
-    def __init__(self, junction: JunctionMap, frame_duration: float, reaction_time: float = REACTION_TIME) -> None:
+    def __init__(
+        self, junction: JunctionMap, frame_duration: float, reaction_time: float = REACTION_TIME, turn_margin: float = 0.0
+    ) -> None:
         self.junction = junction
+        self.turn_margin = turn_margin
         self.frame_duration = frame_duration
         self.reaction_time = reaction_time
         self._leaders: dict[int, tuple[float, float]] = {}
@@ -361,6 +369,7 @@ class JunctionTraffic:
                 future_arcs[row].reshape(shape),
                 future_laterals[row].reshape(shape),
                 widened=~is_commanded,
+                turn_margin=self.turn_margin,
             )
             gaps[i, i] = np.inf
         # Reaction time to the ego: drivers respond to one another at once (the junction model coordinates them), to an
