@@ -169,13 +169,8 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
 
     def _check_config(self) -> None:
         config = self.config
-        choices = {
-            "task": TASK_CHOICES,
-            "ego_dynamics": EGO_DYNAMICS,
-            "reward_preset": REWARD_PRESETS,
-            "traffic_model": TRAFFIC_MODELS,
-            "major_road": MAJOR_ROADS,
-        }
+        choices = {"task": TASK_CHOICES, "ego_dynamics": EGO_DYNAMICS, "reward_preset": REWARD_PRESETS}
+        choices.update(traffic_model=TRAFFIC_MODELS, major_road=MAJOR_ROADS)
         for key, valid in choices.items():
             if config[key] not in valid:
                 raise ValueError(f"unknown {key} {config[key]!r}, valid ones are {', '.join(map(repr, valid))}")
@@ -189,16 +184,11 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
             )
         ranges = ("vehicle_speed_range", "ego_speed_range", "ego_longitudinal_range", "acceleration_range", "steering_range")
         for key in ranges:
-            low, high = config[key]
-            if not low <= high:
+            if not config[key][0] <= config[key][1]:
                 raise ValueError(f"{key} must be [low, high] with low <= high, got {config[key]!r}")
         for key in ("acceleration_range", "steering_range"):
             if not config[key][0] < config[key][1]:
                 raise ValueError(f"{key} must not be empty, got {config[key]!r}")
-        margin = config["turn_tracking_margin"]
-        number = isinstance(margin, int | float | np.integer | np.floating) and not isinstance(margin, bool)
-        if not (number and 0.0 <= margin < np.inf):
-            raise ValueError(f"turn_tracking_margin must be a finite number of metres >= 0, got {margin!r}")
         for key in ("spawn_probability", "initial_exit_share", "yielding_share"):
             if not 0.0 <= config[key] <= 1.0:
                 raise ValueError(f"{key} must be in [0, 1], got {config[key]!r}")
@@ -213,8 +203,9 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
             raise ValueError(f"destination_reward_weight must be finite and >= 0 (a cost on the distance), got {weight!r}")
         if config["yielding_share"] < 1.0 and config["traffic_model"] != "junction":
             raise ValueError("yielding_share < 1 needs traffic_model 'junction' (highway-env's road decides its yielding)")
-        if not config["crash_clear_time"] >= 0.0:
-            raise ValueError(f"crash_clear_time must be >= 0 (s), got {config['crash_clear_time']!r}")
+        for key in ("crash_clear_time", "turn_tracking_margin"):  # s, m
+            if isinstance(config[key], bool) or not (isinstance(config[key], int | float) and 0.0 <= config[key] < np.inf):
+                raise ValueError(f"{key} must be a finite number >= 0, got {config[key]!r}")
         self._vehicle_type()
 
     @staticmethod
@@ -265,17 +256,14 @@ class UnsignalizedIntersectionEnv(AbstractEnv):
             self.drivable_area = DrivableArea()
             self.junction = JunctionMap(self._network)
         road_class = FastIntersectionRoad if fast else IntersectionRoad
+        frame = 1.0 / self.config["simulation_frequency"]
         self.road = road_class(
             network=self._network,
             np_random=self.np_random,
             record_history=self.config["show_trajectories"],
             neighbour_vehicles_connected_lanes=self.config["neighbour_vehicles_connected_lanes"],
             yield_horizon=self.config["yield_horizon"],
-            traffic=JunctionTraffic(
-                self.junction,
-                1.0 / self.config["simulation_frequency"],
-                turn_margin=float(self.config["turn_tracking_margin"]),
-            )
+            traffic=JunctionTraffic(self.junction, frame, turn_margin=float(self.config["turn_tracking_margin"]))
             if self.config["traffic_model"] == "junction"
             else None,
         )
