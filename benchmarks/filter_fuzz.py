@@ -48,6 +48,7 @@ import torch
 from sb3_usdc.envs import ENV_ID, TASKS, register_envs
 from sb3_usdc.envs.drivers import LaneFollower, RuleBasedExpert
 from sb3_usdc.evaluate import load_model, make_test_env
+from sb3_usdc.metrics import episode_outcome
 from sb3_usdc.safety import HOCBFSafetyFilter, attach_model
 from sb3_usdc.safety.filter import FilterResult, SafetyFilter
 from sb3_usdc.safety.ladder import BACKENDS, LEAST_VIOLATION_SPEED, LinearRows
@@ -314,7 +315,7 @@ def closed_loop(
                             evidence = raw_soft_evidence(flt, scene, u_rl)
                             cases.append({"classes": classes, **evidence, **where, "statuses": statuses})
                         step += 1
-                    counts[f"outcome:{'collision' if info['crashed'] else 'success' if info['arrived'] else 'frozen'}"] += 1
+                    counts[f"outcome:{episode_outcome(info)}"] += 1
                 env.close()
                 key = f"{constraints}/{mode}/{task}"
                 results[key] = {"counts": dict(counts), "raw_soft_share": counts["raw_soft"] / max(counts["calls"], 1)}
