@@ -154,7 +154,7 @@ def path_obstacles(
     front = arc + Vehicle.LENGTH / 2
     gaps, speeds = np.full(len(circle_arcs), np.inf), np.zeros(len(circle_arcs))
     widen = turn_margin > 0.0 and widened is not None and widened.any() and path.turning
-    half_width = np.full(circle_arcs.shape, PATH_HALF_WIDTH)
+    half_width = np.full(circle_arcs.shape, PATH_HALF_WIDTH) if widen else PATH_HALF_WIDTH
     if widen:
         half_width[widened] += turn_margin * path.in_turn(circle_arcs[widened])
     on_path = (circle_laterals < half_width) & (circle_arcs > arc)
@@ -164,7 +164,7 @@ def path_obstacles(
         gaps[hit] = first - CIRCLE_RADIUS - front
         speeds[hit] = np.maximum(np.einsum("kj,kj->k", velocities[hit], path.tangent_at(first)), 0.0)
     if predicted_arcs.size:
-        future_width = np.full(predicted_arcs.shape, PATH_HALF_WIDTH)
+        future_width = np.full(predicted_arcs.shape, PATH_HALF_WIDTH) if widen else PATH_HALF_WIDTH
         if widen:
             flagged = widened[predicted]
             future_width[:, flagged] += turn_margin * path.in_turn(predicted_arcs[:, flagged])
