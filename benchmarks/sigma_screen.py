@@ -1,23 +1,30 @@
 """
 What makes sigma_EU flag the unfamiliar (issue 19, item 2), screened without RL: USDC's critic ensemble is fitted,
-supervised, to the discounted Monte-Carlo returns of the rule-based expert's episodes in the default environment (the
-pairwise quantile-Huber loss of E18 against the scaled return, with each setting's bootstrap masks), then scored on
-held-back episodes: the per-step AUROC of sigma_EU (and sigma_AU) of held-back in-distribution transitions against
-transitions of the same expert in shifted traffic (``benchmarks/ood_suite.py``'s largest sizes).
+supervised, to the discounted Monte-Carlo returns of in-distribution episodes (the pairwise quantile-Huber loss of
+E18 against the scaled return, with each setting's bootstrap masks), then scored on held-back episodes: the AUROC of
+sigma_EU (and sigma_AU) of held-back in-distribution transitions against transitions in shifted traffic
+(``benchmarks/ood_suite.py``'s largest sizes), per step and per episode (each episode's mean sigma).
+
+``--states`` picks the data (``benchmarks/screen_data.py``): ``expert``, the rule-based expert's episodes (whose
+states move little under a shift), or ``learner``, the shipped model's own episodes in the OOD suite's conditions
+(then also scored: ``id-control``, the ID-vs-ID control, and the shipped model's own critic as the row ``shipped``).
 
 One change from USDC's defaults per setting (AttentionPolicy, 5 members, prior scale 1 with [64, 64] priors,
-bootstrap 0.8): prior scale 0 / 3 / 10, [256, 256] priors, bootstrap 0.5 / 1.0, 3 / 10 members, and the MLP
-[256, 256] with raw or standardised inputs (standardising the attention network's input would break its presence
-masks). sigma_EU is scored both as the paper's (std over members of each member's CVaR_0.25, E20) and as the std of
-the members' means.
+bootstrap 0.8): prior scale 0 / 3 / 10, [256, 256] priors, bootstrap 0.5 / 1.0, 3 / 10 members, the MLP [256, 256]
+with raw or standardised inputs, and (settings added for the learner's states) priors that read the standardised
+observation, the attention critic on standardised inputs (its presence flags and absent slots kept), and the
+standardised MLP with a larger prior or a smaller bootstrap probability. sigma_EU is scored both as the paper's (std
+over members of each member's CVaR_0.25, E20) and as the std of the members' means.
 
 Usage::
 
     OMP_NUM_THREADS=1 python -m benchmarks.sigma_screen --out benchmarks/results/sigma_screen.json
+    OMP_NUM_THREADS=1 python -m benchmarks.sigma_screen --states learner --data /tmp/learner.npz \
+        --out benchmarks/results/sigma_screen_learner.json
     OMP_NUM_THREADS=1 python -m benchmarks.sigma_screen default prior-0 --steps 1000 --out /tmp/screen.json
 
-A setting takes 1-2 min on one core (3,000 steps) after the expert's episodes are collected (~3 min, cached in
-``--data``).
+A setting takes 1-2 min on one core (3,000 steps) after the episodes are collected (expert ~3 min, learner ~15 min;
+cached in ``--data``).
 """
 
 from __future__ import annotations
@@ -31,21 +38,23 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch as th
+from torch import nn
 
-from benchmarks.ood_suite import SHIFTS, ObservationNoise, auroc
-from sb3_usdc.common.demonstrations import collect_demonstrations
+from benchmarks.ood_suite import auroc
+from benchmarks.screen_data import SCREEN_SHIFTS, screen_data, twin_share
 from sb3_usdc.common.quantiles import masked_quantile_huber_loss, member_cvar
 from sb3_usdc.common.uncertainty import aleatoric_uncertainty, epistemic_uncertainty
 from sb3_usdc.envs import ENV_ID, register_envs
-from sb3_usdc.envs.drivers import RuleBasedExpert
+from sb3_usdc.envs.layout import ObservationLayout
 from sb3_usdc.usdc import USDC
 
-GAMMA = 0.99
 RETURN_SCALE = 50.0
 CVAR_BETA = 0.25
-#: the shifts the screen scores against (the largest size of each in the OOD suite)
-SCREEN_SHIFTS = ("faster", "slower", "denser", "no-yield", "obs-noise", "dynamic-ego", "vehicle-size")
-DEFAULT = dict(policy="AttentionPolicy", n_critics=5, prior_scale=1.0, bootstrap_prob=0.8, policy_kwargs={}, normalise=False)
+SHIPPED = "sb3_usdc/data/usdc_intersection.zip"
+#: ``normalise``: standardise the critic's input ("all"; "attention": all but the presence flags and the task one-hot,
+#: absent vehicle slots kept zero), or only the priors' input ("prior"), with the training split's mean and std
+DEFAULT = dict(policy="AttentionPolicy", n_critics=5, prior_scale=1.0, bootstrap_prob=0.8, policy_kwargs={}, normalise=None)
+MLP = dict(policy="MlpPolicy", policy_kwargs=dict(net_arch=[256, 256]))
 SETTINGS: dict[str, dict[str, Any]] = {
     "default": {},
     "prior-0": dict(prior_scale=0.0),
@@ -56,75 +65,112 @@ SETTINGS: dict[str, dict[str, Any]] = {
     "bootstrap-1.0": dict(bootstrap_prob=1.0),
     "members-3": dict(n_critics=3),
     "members-10": dict(n_critics=10),
-    "mlp": dict(policy="MlpPolicy", policy_kwargs=dict(net_arch=[256, 256])),
-    "mlp-normalised": dict(policy="MlpPolicy", policy_kwargs=dict(net_arch=[256, 256]), normalise=True),
+    "mlp": MLP,
+    "mlp-normalised": dict(**MLP, normalise="all"),
+    # added with the learner's states
+    "prior-normalised": dict(normalise="prior"),
+    "prior-normalised-10": dict(normalise="prior", prior_scale=10.0),
+    "attention-normalised": dict(normalise="attention"),
+    "mlp-prior-normalised": dict(**MLP, normalise="prior"),
+    "mlp-normalised-prior-3": dict(**MLP, normalise="all", prior_scale=3.0),
+    "mlp-normalised-prior-10": dict(**MLP, normalise="all", prior_scale=10.0),
+    "mlp-normalised-bootstrap-0.5": dict(**MLP, normalise="all", bootstrap_prob=0.5),
+    "mlp-normalised-bootstrap-0.3": dict(**MLP, normalise="all", bootstrap_prob=0.3),
 }
 
 
-def expert_episodes(config: dict[str, Any], noise: float, n_episodes: int, seed: int) -> dict[str, np.ndarray]:
-    """The expert's transitions (5 Hz, random tasks): observations, actions and discounted returns-to-go."""
-    env = gym.make(ENV_ID, config=config)
-    driver = RuleBasedExpert(env.unwrapped)
-    if noise > 0.0:
-        env = ObservationNoise(env, noise)  # the expert drives on the true state; the critic sees the noisy one
-    transitions, _ = collect_demonstrations(env, driver, n_episodes, seed=seed)
-    env.close()
-    returns, to_go = np.zeros(len(transitions), dtype=np.float32), 0.0
-    for i in range(len(transitions) - 1, -1, -1):
-        reward, done = transitions[i][3], transitions[i][4]
-        to_go = reward if done else reward + GAMMA * to_go
-        returns[i] = to_go
-    return {
-        "obs": np.array([t[0] for t in transitions], dtype=np.float32),
-        "actions": np.array([t[2] for t in transitions], dtype=np.float32),
-        "returns": returns,
-    }
+class Standardise(nn.Module):
+    """
+    ``(x - mean) / std`` on the last dimension, with fixed statistics (buffers): the first layer of a prior network
+    that reads the standardised observation (and the scaled action, mean 0 and std 1).
+
+    :param mean: shape (in_features,)
+    :param std: shape (in_features,), positive
+    """
+
+    def __init__(self, mean: np.ndarray, std: np.ndarray) -> None:
+        super().__init__()
+        self.register_buffer("mean", th.as_tensor(mean, dtype=th.float32))
+        self.register_buffer("std", th.as_tensor(std, dtype=th.float32))
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        return (x - self.mean) / self.std
 
 
-def screen_data(path: Path, n_train: int, n_test: int, n_shifted: int) -> dict[str, dict[str, np.ndarray]]:
-    """ID train / test episodes and the shifted ones, collected once and cached in ``path`` (an .npz)."""
-    if path.exists():
-        flat = np.load(path)
-        return {name: {key: flat[f"{name}/{key}"] for key in ("obs", "actions", "returns")} for name in
-                {k.split("/")[0] for k in flat.files}}  # fmt: skip
-    data = {"train": expert_episodes({}, 0.0, n_train, 3_000_000), "test": expert_episodes({}, 0.0, n_test, 3_100_000)}
-    for shift in SCREEN_SHIFTS:
-        _, config, noise = SHIFTS[shift][-1]
-        data[shift] = expert_episodes(config, noise, n_shifted, 3_100_000)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(path, **{f"{name}/{key}": value for name, part in data.items() for key, value in part.items()})
-    return data
+def standardisation(obs: np.ndarray, mode: str) -> tuple[np.ndarray, np.ndarray]:
+    """
+    Mean and std (floored at 0.05: features nearly constant in training) of the training observations; ``"attention"``
+    leaves the presence flags and the task one-hot as they are (mean 0, std 1) and takes a vehicle feature's statistics
+    over the present slots of every slot (one per feature: the slots share their encoder).
+    """
+    mean, std = obs.mean(axis=0), np.maximum(obs.std(axis=0), 0.05)
+    if mode == "attention":
+        layout = ObservationLayout.from_size(obs.shape[1])
+        vehicles = layout.split(obs)["vehicles"]
+        present = vehicles[vehicles[..., 0] > 0.5]
+        block = layout.slices["vehicles"]
+        mean[block] = np.tile(present.mean(axis=0), layout.n_vehicles)
+        std[block] = np.tile(np.maximum(present.std(axis=0), 0.05), layout.n_vehicles)
+        keep = [layout.slices["ego"].start, layout.slices["task"]] + [block.start + 6 * k for k in range(layout.n_vehicles)]
+        for index in keep:
+            mean[index], std[index] = 0.0, 1.0
+    return mean, std
 
 
-def fit_and_score(setting: dict[str, Any], data: dict[str, dict[str, np.ndarray]], steps: int, seed: int) -> dict:
-    """Fit one setting's critic ensemble to the ID returns; AUROC of its sigmas on every shift against ID test."""
+def critic_inputs(obs: np.ndarray, mode: str | None, stats: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """The observations as the critic takes them under ``normalise=mode``."""
+    if mode not in ("all", "attention"):
+        return obs
+    out = (obs - stats[0]) / stats[1]
+    if mode == "attention":  # absent vehicle slots stay all zeros (the attention masks them out)
+        layout = ObservationLayout.from_size(obs.shape[1])
+        vehicles = out[:, layout.slices["vehicles"]].reshape(len(obs), layout.n_vehicles, -1)
+        vehicles *= obs[:, layout.slices["vehicles"]].reshape(len(obs), layout.n_vehicles, -1)[..., :1] > 0.5
+        out[:, layout.slices["vehicles"]] = vehicles.reshape(len(obs), -1)
+    return out
+
+
+def fit_and_score(setting: dict[str, Any] | None, data: dict[str, dict[str, np.ndarray]], steps: int, seed: int) -> dict:
+    """
+    Fit one setting's critic ensemble to the ID returns (``None``: the shipped model's critic, not fitted); AUROC of
+    its sigmas on every shift (and ``id-control``) against ID test.
+    """
     th.manual_seed(seed)
-    kwargs = {**DEFAULT, **setting}
-    model = USDC(
-        kwargs["policy"], gym.make(ENV_ID), n_critics=kwargs["n_critics"], prior_scale=kwargs["prior_scale"],
-        bootstrap_prob=kwargs["bootstrap_prob"], policy_kwargs=kwargs["policy_kwargs"] or None, seed=seed, device="cpu",
-    )  # fmt: skip
+    kwargs = {**DEFAULT, **(setting or {})}
+    if setting is None:
+        model = USDC.load(SHIPPED, device="cpu")
+    else:
+        model = USDC(
+            kwargs["policy"], gym.make(ENV_ID), n_critics=kwargs["n_critics"], prior_scale=kwargs["prior_scale"],
+            bootstrap_prob=kwargs["bootstrap_prob"], policy_kwargs=kwargs["policy_kwargs"] or None, seed=seed, device="cpu",
+        )  # fmt: skip
     critic = model.critic
     train = data["train"]
-    mean, std = train["obs"].mean(axis=0), np.maximum(train["obs"].std(axis=0), 0.05)  # features nearly constant in training
+    stats = standardisation(train["obs"], kwargs["normalise"] or "all")
+    if kwargs["normalise"] == "prior":
+        action_dim = train["actions"].shape[1]
+        prior_stats = (np.concatenate([stats[0], np.zeros(action_dim)]), np.concatenate([stats[1], np.ones(action_dim)]))
+        critic.prior_net = nn.Sequential(Standardise(*prior_stats), *critic.prior_net)
 
     def inputs(part: dict[str, np.ndarray]) -> tuple[th.Tensor, th.Tensor]:
-        obs = (part["obs"] - mean) / std if kwargs["normalise"] else part["obs"]
+        obs = critic_inputs(part["obs"], kwargs["normalise"], stats)
         return th.as_tensor(obs, dtype=th.float32), th.as_tensor(model.policy.scale_action(part["actions"]))
 
-    obs, actions = inputs(train)
-    targets = th.as_tensor(train["returns"] / RETURN_SCALE).view(-1, 1, 1)
-    rng = np.random.default_rng(seed)
-    masks = th.as_tensor(rng.uniform(size=(len(obs), kwargs["n_critics"])) < kwargs["bootstrap_prob"], dtype=th.float32)
-    optimizer = th.optim.Adam([p for p in critic.parameters() if p.requires_grad], lr=3e-4)
-    start = time.perf_counter()
-    for _ in range(steps):
-        index = th.as_tensor(rng.integers(len(obs), size=256))
-        loss = masked_quantile_huber_loss(critic(obs[index], actions[index]), targets[index], masks[index])
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-    seconds = time.perf_counter() - start
+    result: dict[str, Any] = {"seconds": 0.0}
+    if setting is not None:
+        obs, actions = inputs(train)
+        targets = th.as_tensor(train["returns"] / RETURN_SCALE).view(-1, 1, 1)
+        rng = np.random.default_rng(seed)
+        masks = th.as_tensor(rng.uniform(size=(len(obs), kwargs["n_critics"])) < kwargs["bootstrap_prob"], dtype=th.float32)
+        optimizer = th.optim.Adam([p for p in critic.parameters() if p.requires_grad], lr=3e-4)
+        start = time.perf_counter()
+        for _ in range(steps):
+            index = th.as_tensor(rng.integers(len(obs), size=256))
+            loss = masked_quantile_huber_loss(critic(obs[index], actions[index]), targets[index], masks[index])
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+        result["seconds"] = time.perf_counter() - start
 
     def sigmas(part: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         part_obs, part_actions = inputs(part)
@@ -136,54 +182,79 @@ def fit_and_score(setting: dict[str, Any], data: dict[str, dict[str, np.ndarray]
             "eu_cvar": epistemic_uncertainty(member_cvar(quantiles, CVAR_BETA)).numpy(),
             "eu_mean": epistemic_uncertainty(quantiles.mean(dim=-1)).numpy(),
             "au": aleatoric_uncertainty(quantiles).numpy(),
+            "value": quantiles.mean(dim=(1, 2)).numpy(),
         }
 
+    def per_episode(part: dict[str, np.ndarray], values: np.ndarray) -> np.ndarray:
+        return np.bincount(part["episode"], weights=values) / np.bincount(part["episode"])
+
     reference = sigmas(data["test"])
-    with th.no_grad():
-        test_obs, test_actions = inputs(data["test"])
-        value = critic(test_obs, test_actions).mean(dim=(1, 2)).numpy()
-    result = {"seconds": seconds, "test_return_mse": float(np.mean((value - data["test"]["returns"] / RETURN_SCALE) ** 2))}
-    for shift in SCREEN_SHIFTS:
-        shifted = sigmas(data[shift])
-        result[shift] = {name: auroc(reference[name], shifted[name]) for name in reference}
-    for name in reference:
-        result[f"mean_{name}"] = float(np.mean([result[shift][name] for shift in SCREEN_SHIFTS]))
+    value = reference.pop("value")
+    result["test_return_mse"] = float(np.mean((value - data["test"]["returns"] / RETURN_SCALE) ** 2))
+    has_episodes = "episode" in data["test"]
+    scored = [name for name in ("id-control", *SCREEN_SHIFTS, "train") if name in data]
+    for name in scored:
+        shifted = sigmas(data[name])
+        if name == "train":  # held-back ID against the training split: > 0.5 where the fit knows its own data
+            result["test-vs-train"] = {key: auroc(shifted[key], reference[key]) for key in reference}
+            continue
+        result[name] = {key: auroc(reference[key], shifted[key]) for key in reference}
+        if has_episodes:
+            result[name].update(
+                {
+                    f"{key}_episode": auroc(per_episode(data["test"], reference[key]), per_episode(data[name], shifted[key]))
+                    for key in reference
+                }
+            )
+    for key in list(result[SCREEN_SHIFTS[0]]):
+        result[f"mean_{key}"] = float(np.mean([result[shift][key] for shift in SCREEN_SHIFTS]))
     return result
 
 
 def table(results: dict[str, dict]) -> str:
-    """Markdown table: mean AUROC over the shifts of each sigma, and sigma_EU (CVaR) per shift."""
-    head = "| setting | test return MSE | sigma_EU (CVaR) | sigma_EU (mean) | sigma_AU | " + " | ".join(SCREEN_SHIFTS) + " |"
-    lines = [head, "|" + "---|" * (5 + len(SCREEN_SHIFTS))]
+    """Markdown table: mean AUROC over the shifts of each sigma, sigma_EU (CVaR) per shift, and the controls."""
+    control = any("id-control" in row for row in results.values())
+    head = "| setting | test return MSE | sigma_EU (CVaR) step / episode | sigma_EU (mean) | sigma_AU | "
+    head += " | ".join(SCREEN_SHIFTS) + (" | id-control | test vs train |" if control else " |")
+    lines = [head, "|" + "---|" * (5 + len(SCREEN_SHIFTS) + 2 * control)]
     for name, row in results.items():
         shifts = " | ".join(f"{row[shift]['eu_cvar']:.2f}" for shift in SCREEN_SHIFTS)
-        lines.append(
-            f"| {name} | {row['test_return_mse']:.3f} | {row['mean_eu_cvar']:.2f} | {row['mean_eu_mean']:.2f} | "
+        episode = f" / {row['mean_eu_cvar_episode']:.2f}" if "mean_eu_cvar_episode" in row else ""
+        line = (
+            f"| {name} | {row['test_return_mse']:.3f} | {row['mean_eu_cvar']:.2f}{episode} | {row['mean_eu_mean']:.2f} | "
             f"{row['mean_au']:.2f} | {shifts} |"
         )
+        if control:
+            line += f" {row['id-control']['eu_cvar']:.2f} | {row['test-vs-train']['eu_cvar']:.2f} |"
+        lines.append(line)
     return "\n".join(lines)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("settings", nargs="*", help=f"some of {list(SETTINGS)}; default: all")
+    parser.add_argument("settings", nargs="*", help=f"some of {list(SETTINGS)} (and 'shipped' with learner states)")
+    parser.add_argument("--states", choices=("expert", "learner"), default="expert", help="whose episodes (see above)")
     parser.add_argument("--steps", type=int, default=3000)
-    parser.add_argument("--train-episodes", type=int, default=150)
-    parser.add_argument("--test-episodes", type=int, default=30)
-    parser.add_argument("--shifted-episodes", type=int, default=30)
-    parser.add_argument("--data", type=Path, default=Path("benchmarks/results/sigma_screen_data.npz"))
+    parser.add_argument("--train-episodes", type=int, default=150, help="expert: in all; learner: per task")
+    parser.add_argument("--test-episodes", type=int, default=30, help="expert: in all; learner: per task")
+    parser.add_argument("--shifted-episodes", type=int, default=30, help="expert: in all; learner: per task")
+    parser.add_argument("--data", type=Path, default=None, help="cache (.npz); default benchmarks/results/sigma_screen_{states}.npz")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
-    unknown = set(args.settings) - set(SETTINGS)
+    known = [*SETTINGS, "shipped"] if args.states == "learner" else list(SETTINGS)
+    unknown = set(args.settings) - set(known)
     if unknown:
-        parser.error(f"unknown settings {sorted(unknown)}, expected some of {list(SETTINGS)}")
+        parser.error(f"unknown settings {sorted(unknown)}, expected some of {known}")
     th.set_num_threads(1)
     register_envs()
-    data = screen_data(args.data, args.train_episodes, args.test_episodes, args.shifted_episodes)
+    path = args.data or Path(f"benchmarks/results/sigma_screen_{args.states}.npz")
+    data = screen_data(path, args.states, args.train_episodes, args.test_episodes, args.shifted_episodes, SHIPPED)
     print({name: len(part["obs"]) for name, part in data.items()}, flush=True)
+    if "episode" in data["test"]:
+        print("identical to ID:", {s: round(twin_share(data["test"], data[s]), 3) for s in ("id-control", *SCREEN_SHIFTS) if s in data})
     results: dict[str, dict] = json.loads(args.out.read_text()) if args.out.exists() else {}
-    for name in args.settings or list(SETTINGS):
-        results[name] = fit_and_score(SETTINGS[name], data, args.steps, seed=0)
+    for name in args.settings or known:
+        results[name] = fit_and_score(None if name == "shipped" else SETTINGS[name], data, args.steps, seed=0)
         print(name, {k: round(v, 3) for k, v in results[name].items() if k.startswith("mean_")}, flush=True)
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=1))
