@@ -125,7 +125,10 @@ def screen_data(
         return load_parts(path)
     conditions = {name: SHIFTS[name][-1][1:] for name in SCREEN_SHIFTS}  # name -> (config, noise)
     if states == "expert":
-        data = {"train": expert_episodes({}, 0.0, n_train, TRAIN_SEED), "test": expert_episodes({}, 0.0, n_test, EXPERT_TEST_SEED)}
+        data = {
+            "train": expert_episodes({}, 0.0, n_train, TRAIN_SEED),
+            "test": expert_episodes({}, 0.0, n_test, EXPERT_TEST_SEED),
+        }
         data.update({name: expert_episodes(*conditions[name], n_shifted, EXPERT_TEST_SEED) for name in SCREEN_SHIFTS})
     else:
         from sb3_usdc.evaluate import load_model
@@ -146,9 +149,9 @@ def twin_share(reference: dict[str, np.ndarray], shifted: dict[str, np.ndarray])
     Share of ``shifted``'s transitions whose observation equals, to the last bit, the ``reference`` observation of the
     same episode index and step (the same reset seed): steps no function of the observation can tell apart.
     """
-    index = {(e, s): k for k, (e, s) in enumerate(zip(reference["episode"], reference["step"]))}
+    index = {(e, s): k for k, (e, s) in enumerate(zip(reference["episode"], reference["step"], strict=True))}
     same = [
         k_ref is not None and np.array_equal(reference["obs"][k_ref], shifted["obs"][k])
-        for k, k_ref in enumerate(index.get((e, s)) for e, s in zip(shifted["episode"], shifted["step"]))
+        for k, k_ref in enumerate(index.get((e, s)) for e, s in zip(shifted["episode"], shifted["step"], strict=True))
     ]
     return float(np.mean(same))

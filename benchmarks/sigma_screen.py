@@ -190,7 +190,8 @@ def fit_and_score(setting: dict[str, Any] | None, data: dict[str, dict[str, np.n
 
     reference = sigmas(data["test"])
     value = reference.pop("value")
-    result["test_return_mse"] = float(np.mean((value - data["test"]["returns"] / RETURN_SCALE) ** 2))
+    scale = 1.0 if setting is None else RETURN_SCALE  # the shipped critic predicts unscaled returns
+    result["test_return_mse"] = float(np.mean((value - data["test"]["returns"] / scale) ** 2))
     has_episodes = "episode" in data["test"]
     scored = [name for name in ("id-control", *SCREEN_SHIFTS, "train") if name in data]
     for name in scored:
@@ -209,6 +210,51 @@ def fit_and_score(setting: dict[str, Any] | None, data: dict[str, dict[str, np.n
     for key in list(result[SCREEN_SHIFTS[0]]):
         result[f"mean_{key}"] = float(np.mean([result[shift][key] for shift in SCREEN_SHIFTS]))
     return result
+
+
+def references(data: dict[str, dict[str, np.ndarray]], seed: int = 0, k: int = 5) -> dict[str, dict[str, float]]:
+    """
+    What the observation itself separates, per step, against ID test (learner states): ``knn``, an unsupervised
+    novelty score (the distance of a standardised observation to its ``k``-th nearest training observation), and
+    ``classifier``, a supervised ceiling (an MLP [64, 64] told ID from the shift on the even-numbered episodes of
+    both, scored on the odd-numbered ones; ID test and a shift share their seeds episode by episode).
+    """
+    th.manual_seed(seed)
+    mean, std = standardisation(data["train"]["obs"], "all")
+
+    def standardised(part: dict[str, np.ndarray]) -> th.Tensor:
+        return th.as_tensor((part["obs"] - mean) / std, dtype=th.float32)
+
+    train = standardised(data["train"])
+
+    def knn(part: dict[str, np.ndarray]) -> np.ndarray:
+        x = standardised(part)
+        return th.cat([th.cdist(x[j : j + 512], train).kthvalue(k, dim=1).values for j in range(0, len(x), 512)]).numpy()
+
+    out: dict[str, dict[str, float]] = {"knn": {}, "classifier": {}}
+    test, test_knn = standardised(data["test"]), knn(data["test"])
+    for name in ("id-control", *SCREEN_SHIFTS):
+        out["knn"][name] = auroc(test_knn, knn(data[name]))
+        shifted = standardised(data[name])
+        fit_test, fit_shift = data["test"]["episode"] % 2 == 0, data[name]["episode"] % 2 == 0
+        x = th.cat([test[fit_test], shifted[fit_shift]])
+        y = th.cat([th.zeros(int(fit_test.sum())), th.ones(int(fit_shift.sum()))])
+        net = nn.Sequential(nn.Linear(x.shape[1], 64), nn.ReLU(), nn.Linear(64, 64), nn.ReLU(), nn.Linear(64, 1))
+        optimizer = th.optim.Adam(net.parameters(), lr=1e-3)
+        rng = np.random.default_rng(seed)
+        for _ in range(2000):
+            index = th.as_tensor(rng.integers(len(x), size=256))
+            loss = nn.functional.binary_cross_entropy_with_logits(net(x[index]).squeeze(1), y[index])
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+        with th.no_grad():
+            out["classifier"][name] = auroc(
+                net(test[~fit_test]).squeeze(1).numpy(), net(shifted[~fit_shift]).squeeze(1).numpy()
+            )
+    for scores in out.values():
+        scores["mean"] = float(np.mean([scores[shift] for shift in SCREEN_SHIFTS]))
+    return out
 
 
 def table(results: dict[str, dict]) -> str:
@@ -238,7 +284,10 @@ def main() -> None:
     parser.add_argument("--train-episodes", type=int, default=150, help="expert: in all; learner: per task")
     parser.add_argument("--test-episodes", type=int, default=30, help="expert: in all; learner: per task")
     parser.add_argument("--shifted-episodes", type=int, default=30, help="expert: in all; learner: per task")
-    parser.add_argument("--data", type=Path, default=None, help="cache (.npz); default benchmarks/results/sigma_screen_{states}.npz")
+    parser.add_argument(
+        "--data", type=Path, default=None, help="cache (.npz); default benchmarks/results/sigma_screen_{states}.npz"
+    )
+    parser.add_argument("--references", action="store_true", help="also score knn novelty and a classifier (learner states)")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
     known = [*SETTINGS, "shipped"] if args.states == "learner" else list(SETTINGS)
@@ -251,14 +300,21 @@ def main() -> None:
     data = screen_data(path, args.states, args.train_episodes, args.test_episodes, args.shifted_episodes, SHIPPED)
     print({name: len(part["obs"]) for name, part in data.items()}, flush=True)
     if "episode" in data["test"]:
-        print("identical to ID:", {s: round(twin_share(data["test"], data[s]), 3) for s in ("id-control", *SCREEN_SHIFTS) if s in data})
+        print(
+            "identical to ID:",
+            {s: round(twin_share(data["test"], data[s]), 3) for s in ("id-control", *SCREEN_SHIFTS) if s in data},
+        )
     results: dict[str, dict] = json.loads(args.out.read_text()) if args.out.exists() else {}
-    for name in args.settings or known:
+    if args.references:
+        results["references"] = references(data)
+        print({name: {k: round(v, 2) for k, v in row.items()} for name, row in results["references"].items()}, flush=True)
+        args.out.write_text(json.dumps(results, indent=1))
+    for name in args.settings or ([] if args.references else known):
         results[name] = fit_and_score(None if name == "shipped" else SETTINGS[name], data, args.steps, seed=0)
         print(name, {k: round(v, 3) for k, v in results[name].items() if k.startswith("mean_")}, flush=True)
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=1))
-    print(table(results))
+    print(table({name: row for name, row in results.items() if name != "references"}))
 
 
 if __name__ == "__main__":
