@@ -52,8 +52,12 @@ RETURN_SCALE = 50.0
 CVAR_BETA = 0.25
 SHIPPED = "sb3_usdc/data/usdc_intersection.zip"
 #: ``normalise``: standardise the critic's input ("all"; "attention": all but the presence flags and the task one-hot,
-#: absent vehicle slots kept zero), or only the priors' input ("prior"), with the training split's mean and std
-DEFAULT = dict(policy="AttentionPolicy", n_critics=5, prior_scale=1.0, bootstrap_prob=0.8, policy_kwargs={}, normalise=None)
+#: absent vehicle slots kept zero), or only the priors' input ("prior"), with the training split's mean and std;
+#: ``bootstrap_unit``: one mask per transition (E18) or per training episode; ``steps``: None takes ``--steps``
+DEFAULT = dict(
+    policy="AttentionPolicy", n_critics=5, prior_scale=1.0, bootstrap_prob=0.8, policy_kwargs={}, normalise=None,
+    bootstrap_unit="transition", steps=None,
+)  # fmt: skip
 MLP = dict(policy="MlpPolicy", policy_kwargs=dict(net_arch=[256, 256]))
 SETTINGS: dict[str, dict[str, Any]] = {
     "default": {},
@@ -76,7 +80,14 @@ SETTINGS: dict[str, dict[str, Any]] = {
     "mlp-normalised-prior-10": dict(**MLP, normalise="all", prior_scale=10.0),
     "mlp-normalised-bootstrap-0.5": dict(**MLP, normalise="all", bootstrap_prob=0.5),
     "mlp-normalised-bootstrap-0.3": dict(**MLP, normalise="all", bootstrap_prob=0.3),
+    "episode-bootstrap-0.5": dict(bootstrap_prob=0.5, bootstrap_unit="episode"),
+    "mlp-normalised-episode-bootstrap-0.5": dict(**MLP, normalise="all", bootstrap_prob=0.5, bootstrap_unit="episode"),
+    "default-12000-steps": dict(steps=12000),
+    "prior-normalised-10-12000-steps": dict(normalise="prior", prior_scale=10.0, steps=12000),
+    "mlp-normalised-12000-steps": dict(**MLP, normalise="all", steps=12000),
 }
+#: episode-bootstrap resamples of the confidence intervals of the sigma_EU (CVaR) AUROCs
+RESAMPLES = 200
 
 
 class Standardise(nn.Module):
@@ -130,6 +141,24 @@ def critic_inputs(obs: np.ndarray, mode: str | None, stats: tuple[np.ndarray, np
     return out
 
 
+def episode_interval(
+    reference: dict[str, np.ndarray], values: np.ndarray, shifted: dict[str, np.ndarray], shifted_values: np.ndarray
+) -> list[float]:
+    """
+    95 % interval of the per-step AUROC of ``shifted_values`` against ``values`` over :data:`RESAMPLES` resamples of
+    whole episodes (with replacement, in both parts): the steps of an episode are not independent.
+    """
+    rng = np.random.default_rng(0)
+
+    def resample(part: dict[str, np.ndarray], x: np.ndarray) -> np.ndarray:
+        episodes = np.unique(part["episode"])
+        steps = [np.flatnonzero(part["episode"] == e) for e in episodes]
+        return x[np.concatenate([steps[k] for k in rng.integers(len(episodes), size=len(episodes))])]
+
+    scores = [auroc(resample(reference, values), resample(shifted, shifted_values)) for _ in range(RESAMPLES)]
+    return [float(np.percentile(scores, 2.5)), float(np.percentile(scores, 97.5))]
+
+
 def fit_and_score(setting: dict[str, Any] | None, data: dict[str, dict[str, np.ndarray]], steps: int, seed: int) -> dict:
     """
     Fit one setting's critic ensemble to the ID returns (``None``: the shipped model's critic, not fitted); AUROC of
@@ -161,10 +190,14 @@ def fit_and_score(setting: dict[str, Any] | None, data: dict[str, dict[str, np.n
         obs, actions = inputs(train)
         targets = th.as_tensor(train["returns"] / RETURN_SCALE).view(-1, 1, 1)
         rng = np.random.default_rng(seed)
-        masks = th.as_tensor(rng.uniform(size=(len(obs), kwargs["n_critics"])) < kwargs["bootstrap_prob"], dtype=th.float32)
+        if kwargs["bootstrap_unit"] == "episode":  # one mask per training episode, for all its transitions
+            draws = rng.uniform(size=(int(train["episode"].max()) + 1, kwargs["n_critics"]))[train["episode"]]
+        else:
+            draws = rng.uniform(size=(len(obs), kwargs["n_critics"]))
+        masks = th.as_tensor(draws < kwargs["bootstrap_prob"], dtype=th.float32)
         optimizer = th.optim.Adam([p for p in critic.parameters() if p.requires_grad], lr=3e-4)
         start = time.perf_counter()
-        for _ in range(steps):
+        for _ in range(kwargs["steps"] or steps):
             index = th.as_tensor(rng.integers(len(obs), size=256))
             loss = masked_quantile_huber_loss(critic(obs[index], actions[index]), targets[index], masks[index])
             optimizer.zero_grad()
@@ -182,6 +215,9 @@ def fit_and_score(setting: dict[str, Any] | None, data: dict[str, dict[str, np.n
             "eu_cvar": epistemic_uncertainty(member_cvar(quantiles, CVAR_BETA)).numpy(),
             "eu_mean": epistemic_uncertainty(quantiles.mean(dim=-1)).numpy(),
             "au": aleatoric_uncertainty(quantiles).numpy(),
+            "eu_over_au": (
+                epistemic_uncertainty(member_cvar(quantiles, CVAR_BETA)) / aleatoric_uncertainty(quantiles)
+            ).numpy(),
             "value": quantiles.mean(dim=(1, 2)).numpy(),
         }
 
@@ -207,7 +243,10 @@ def fit_and_score(setting: dict[str, Any] | None, data: dict[str, dict[str, np.n
                     for key in reference
                 }
             )
-    for key in list(result[SCREEN_SHIFTS[0]]):
+            result[name]["eu_cvar_interval"] = episode_interval(
+                data["test"], reference["eu_cvar"], data[name], shifted["eu_cvar"]
+            )
+    for key in [key for key in result[SCREEN_SHIFTS[0]] if key != "eu_cvar_interval"]:
         result[f"mean_{key}"] = float(np.mean([result[shift][key] for shift in SCREEN_SHIFTS]))
     return result
 
@@ -271,7 +310,8 @@ def table(results: dict[str, dict]) -> str:
             f"{row['mean_au']:.2f} | {shifts} |"
         )
         if control:
-            line += f" {row['id-control']['eu_cvar']:.2f} | {row['test-vs-train']['eu_cvar']:.2f} |"
+            low, high = row["id-control"]["eu_cvar_interval"]
+            line += f" {row['id-control']['eu_cvar']:.2f} ({low:.2f}-{high:.2f}) | {row['test-vs-train']['eu_cvar']:.2f} |"
         lines.append(line)
     return "\n".join(lines)
 

@@ -8,7 +8,7 @@ import pytest
 from benchmarks import screen_data
 from benchmarks.ood_suite import CONTROL_SEED, ID_SEED, SHIFTS, make_env
 from benchmarks.screen_data import SCREEN_SHIFTS, TRAIN_SEED, learner_episodes, transition_arrays, twin_share
-from benchmarks.sigma_screen import SETTINGS, critic_inputs, fit_and_score, standardisation
+from benchmarks.sigma_screen import SETTINGS, critic_inputs, episode_interval, fit_and_score, standardisation
 from sb3_usdc.envs import TASKS, register_envs
 from sb3_usdc.envs.layout import ObservationLayout
 
@@ -99,7 +99,10 @@ def tiny_data() -> dict:
     return data
 
 
-@pytest.mark.parametrize("setting", ["default", "prior-normalised", "attention-normalised", "mlp-normalised"])
+@pytest.mark.parametrize(
+    "setting",
+    ["default", "prior-normalised", "attention-normalised", "mlp-normalised", "mlp-normalised-episode-bootstrap-0.5"],
+)
 def test_fit_and_score_scores_every_shift_the_control_and_the_episodes(tiny_data, setting):
     result = fit_and_score(SETTINGS[setting], tiny_data, steps=3, seed=0)
     for name in ("id-control", *SCREEN_SHIFTS):
@@ -107,6 +110,16 @@ def test_fit_and_score_scores_every_shift_the_control_and_the_episodes(tiny_data
             assert 0.0 <= result[name][key] <= 1.0
     assert 0.0 <= result["test-vs-train"]["eu_cvar"] <= 1.0
     assert result["mean_eu_cvar"] == pytest.approx(np.mean([result[s]["eu_cvar"] for s in SCREEN_SHIFTS]))
+    low, high = result["id-control"]["eu_cvar_interval"]
+    assert 0.0 <= low <= high <= 1.0
+
+
+def test_episode_interval_resamples_whole_episodes():
+    part = {"episode": np.repeat(np.arange(4), 5)}
+    assert episode_interval(part, np.zeros(20), part, np.ones(20)) == [1.0, 1.0]  # every resample fully separated
+    # one episode of the shift far above ID, the others equal: the interval spans the resamples with and without it
+    low, high = episode_interval(part, np.zeros(20), part, np.repeat([0.0, 0.0, 0.0, 1.0], 5))
+    assert low < 0.6 < high
 
 
 def test_attention_standardisation_keeps_presence_flags_and_absent_slots(tiny_data):
