@@ -270,10 +270,12 @@ def references(data: dict[str, dict[str, np.ndarray]], seed: int = 0, k: int = 5
         x = standardised(part)
         return th.cat([th.cdist(x[j : j + 512], train).kthvalue(k, dim=1).values for j in range(0, len(x), 512)]).numpy()
 
-    out: dict[str, dict[str, float]] = {"knn": {}, "classifier": {}}
+    out: dict[str, dict[str, Any]] = {"knn": {}, "classifier": {}, "knn_interval": {}}
     test, test_knn = standardised(data["test"]), knn(data["test"])
     for name in ("id-control", *SCREEN_SHIFTS):
-        out["knn"][name] = auroc(test_knn, knn(data[name]))
+        shifted_knn = knn(data[name])
+        out["knn"][name] = auroc(test_knn, shifted_knn)
+        out["knn_interval"][name] = episode_interval(data["test"], test_knn, data[name], shifted_knn)
         shifted = standardised(data[name])
         fit_test, fit_shift = data["test"]["episode"] % 2 == 0, data[name]["episode"] % 2 == 0
         x = th.cat([test[fit_test], shifted[fit_shift]])
@@ -291,7 +293,7 @@ def references(data: dict[str, dict[str, np.ndarray]], seed: int = 0, k: int = 5
             out["classifier"][name] = auroc(
                 net(test[~fit_test]).squeeze(1).numpy(), net(shifted[~fit_shift]).squeeze(1).numpy()
             )
-    for scores in out.values():
+    for scores in (out["knn"], out["classifier"]):
         scores["mean"] = float(np.mean([scores[shift] for shift in SCREEN_SHIFTS]))
     return out
 
@@ -347,7 +349,7 @@ def main() -> None:
     results: dict[str, dict] = json.loads(args.out.read_text()) if args.out.exists() else {}
     if args.references:
         results["references"] = references(data)
-        print({name: {k: round(v, 2) for k, v in row.items()} for name, row in results["references"].items()}, flush=True)
+        print({name: row for name, row in results["references"].items() if name != "knn_interval"}, flush=True)
         args.out.write_text(json.dumps(results, indent=1))
     for name in args.settings or ([] if args.references else known):
         results[name] = fit_and_score(None if name == "shipped" else SETTINGS[name], data, args.steps, seed=0)
