@@ -323,6 +323,7 @@ def main() -> None:
     parser.add_argument("settings", nargs="*", help=f"some of {list(SETTINGS)} (and 'shipped' with learner states)")
     parser.add_argument("--states", choices=("expert", "learner"), default="expert", help="whose episodes (see above)")
     parser.add_argument("--steps", type=int, default=3000)
+    parser.add_argument("--seed", type=int, default=0, help="of the fit; a row of another seed is named SETTING@seedN")
     parser.add_argument("--train-episodes", type=int, default=150, help="expert: in all; learner: per task")
     parser.add_argument("--test-episodes", type=int, default=30, help="expert: in all; learner: per task")
     parser.add_argument("--shifted-episodes", type=int, default=30, help="expert: in all; learner: per task")
@@ -352,8 +353,9 @@ def main() -> None:
         print({name: row for name, row in results["references"].items() if name != "knn_interval"}, flush=True)
         args.out.write_text(json.dumps(results, indent=1))
     for name in args.settings or ([] if args.references else known):
-        results[name] = fit_and_score(None if name == "shipped" else SETTINGS[name], data, args.steps, seed=0)
-        print(name, {k: round(v, 3) for k, v in results[name].items() if k.startswith("mean_")}, flush=True)
+        row = name if args.seed == 0 else f"{name}@seed{args.seed}"
+        results[row] = fit_and_score(None if name == "shipped" else SETTINGS[name], data, args.steps, seed=args.seed)
+        print(row, {k: round(v, 3) for k, v in results[row].items() if k.startswith("mean_")}, flush=True)
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=1))
     print(table({name: row for name, row in results.items() if name != "references"}))
