@@ -141,6 +141,11 @@ def critic_inputs(obs: np.ndarray, mode: str | None, stats: tuple[np.ndarray, np
     return out
 
 
+def episode_means(part: dict[str, np.ndarray], values: np.ndarray) -> np.ndarray:
+    """The mean of ``values`` (one per transition of ``part``) over each episode."""
+    return np.bincount(part["episode"], weights=values) / np.bincount(part["episode"])
+
+
 def episode_interval(
     reference: dict[str, np.ndarray], values: np.ndarray, shifted: dict[str, np.ndarray], shifted_values: np.ndarray
 ) -> list[float]:
@@ -221,9 +226,6 @@ def fit_and_score(setting: dict[str, Any] | None, data: dict[str, dict[str, np.n
             "value": quantiles.mean(dim=(1, 2)).numpy(),
         }
 
-    def per_episode(part: dict[str, np.ndarray], values: np.ndarray) -> np.ndarray:
-        return np.bincount(part["episode"], weights=values) / np.bincount(part["episode"])
-
     reference = sigmas(data["test"])
     value = reference.pop("value")
     scale = 1.0 if setting is None else RETURN_SCALE  # the shipped critic predicts unscaled returns
@@ -239,7 +241,9 @@ def fit_and_score(setting: dict[str, Any] | None, data: dict[str, dict[str, np.n
         if has_episodes:
             result[name].update(
                 {
-                    f"{key}_episode": auroc(per_episode(data["test"], reference[key]), per_episode(data[name], shifted[key]))
+                    f"{key}_episode": auroc(
+                        episode_means(data["test"], reference[key]), episode_means(data[name], shifted[key])
+                    )
                     for key in reference
                 }
             )
@@ -270,11 +274,12 @@ def references(data: dict[str, dict[str, np.ndarray]], seed: int = 0, k: int = 5
         x = standardised(part)
         return th.cat([th.cdist(x[j : j + 512], train).kthvalue(k, dim=1).values for j in range(0, len(x), 512)]).numpy()
 
-    out: dict[str, dict[str, Any]] = {"knn": {}, "classifier": {}, "knn_interval": {}}
+    out: dict[str, dict[str, Any]] = {"knn": {}, "knn_episode": {}, "classifier": {}, "knn_interval": {}}
     test, test_knn = standardised(data["test"]), knn(data["test"])
     for name in ("id-control", *SCREEN_SHIFTS):
         shifted_knn = knn(data[name])
         out["knn"][name] = auroc(test_knn, shifted_knn)
+        out["knn_episode"][name] = auroc(episode_means(data["test"], test_knn), episode_means(data[name], shifted_knn))
         out["knn_interval"][name] = episode_interval(data["test"], test_knn, data[name], shifted_knn)
         shifted = standardised(data[name])
         fit_test, fit_shift = data["test"]["episode"] % 2 == 0, data[name]["episode"] % 2 == 0
@@ -293,7 +298,7 @@ def references(data: dict[str, dict[str, np.ndarray]], seed: int = 0, k: int = 5
             out["classifier"][name] = auroc(
                 net(test[~fit_test]).squeeze(1).numpy(), net(shifted[~fit_shift]).squeeze(1).numpy()
             )
-    for scores in (out["knn"], out["classifier"]):
+    for scores in (out["knn"], out["knn_episode"], out["classifier"]):
         scores["mean"] = float(np.mean([scores[shift] for shift in SCREEN_SHIFTS]))
     return out
 
