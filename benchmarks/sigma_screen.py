@@ -85,6 +85,9 @@ SETTINGS: dict[str, dict[str, Any]] = {
     "default-12000-steps": dict(steps=12000),
     "prior-normalised-10-12000-steps": dict(normalise="prior", prior_scale=10.0, steps=12000),
     "mlp-normalised-12000-steps": dict(**MLP, normalise="all", steps=12000),
+    "members-20": dict(n_critics=20),
+    # two changes: the two best single changes of the learner's states together
+    "members-10-prior-normalised": dict(n_critics=10, normalise="prior"),
 }
 #: episode-bootstrap resamples of the confidence intervals of the sigma_EU (CVaR) AUROCs
 RESAMPLES = 200
