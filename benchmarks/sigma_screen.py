@@ -45,7 +45,7 @@ from benchmarks.screen_data import SCREEN_SHIFTS, screen_data, twin_share
 from sb3_usdc.common.quantiles import masked_quantile_huber_loss, member_cvar
 from sb3_usdc.common.uncertainty import aleatoric_uncertainty, epistemic_uncertainty
 from sb3_usdc.envs import ENV_ID, register_envs
-from sb3_usdc.envs.layout import ObservationLayout
+from sb3_usdc.envs.layout import VEHICLE_FEATURES, ObservationLayout
 from sb3_usdc.usdc import USDC
 
 RETURN_SCALE = 50.0
@@ -125,7 +125,10 @@ def standardisation(obs: np.ndarray, mode: str) -> tuple[np.ndarray, np.ndarray]
         block = layout.slices["vehicles"]
         mean[block] = np.tile(present.mean(axis=0), layout.n_vehicles)
         std[block] = np.tile(np.maximum(present.std(axis=0), 0.05), layout.n_vehicles)
-        keep = [layout.slices["ego"].start, layout.slices["task"]] + [block.start + 6 * k for k in range(layout.n_vehicles)]
+        width = len(VEHICLE_FEATURES)
+        keep = [layout.slices["ego"].start, layout.slices["task"]] + [
+            block.start + width * k for k in range(layout.n_vehicles)
+        ]
         for index in keep:
             mean[index], std[index] = 0.0, 1.0
     return mean, std
@@ -174,6 +177,10 @@ def fit_and_score(setting: dict[str, Any] | None, data: dict[str, dict[str, np.n
     """
     th.manual_seed(seed)
     kwargs = {**DEFAULT, **(setting or {})}
+    if kwargs["normalise"] not in (None, "all", "attention", "prior"):
+        raise ValueError(f"normalise must be None, 'all', 'attention' or 'prior', got {kwargs['normalise']!r}")
+    if kwargs["normalise"] == "prior" and kwargs["prior_scale"] <= 0:
+        raise ValueError("normalise='prior' needs prior networks (prior_scale > 0)")
     if setting is None:
         model = USDC.load(SHIPPED, device="cpu")
     else:

@@ -122,6 +122,13 @@ def test_episode_interval_resamples_whole_episodes():
     assert low < 0.6 < high
 
 
+def test_fit_and_score_rejects_settings_it_cannot_build(tiny_data):
+    with pytest.raises(ValueError, match="normalise must be"):
+        fit_and_score({"normalise": "batch"}, tiny_data, steps=1, seed=0)
+    with pytest.raises(ValueError, match="prior networks"):
+        fit_and_score({"normalise": "prior", "prior_scale": 0.0}, tiny_data, steps=1, seed=0)
+
+
 def test_attention_standardisation_keeps_presence_flags_and_absent_slots(tiny_data):
     obs = tiny_data["train"]["obs"]
     stats = standardisation(obs, "attention")
