@@ -12,8 +12,8 @@ sb3_usdc/Intersection-v0:
   tau: 0.005
   train_freq: 1
   gradient_steps: 1
-  # episode outcomes in the monitor files, for the learning curves (python -m sb3_usdc.plots curves ...)
-  monitor_kwargs: "dict(info_keywords=('arrived', 'crashed'))"
+  # episode outcomes, off-road collisions and the task in the monitor files (python -m sb3_usdc.plots curves ...)
+  monitor_kwargs: "dict(info_keywords=('arrived', 'crashed', 'offroad', 'task'))"
   n_critics: 5
   n_quantiles: 32
   cvar_beta: 0.25
