@@ -1,0 +1,37 @@
+!!python/object/apply:collections.OrderedDict
+- - - batch_size
+    - 256
+  - - bootstrap_prob
+    - 0.8
+  - - buffer_size
+    - 300000
+  - - cvar_beta
+    - 0.25
+  - - gamma
+    - 0.99
+  - - gradient_steps
+    - 1
+  - - learning_rate
+    - 0.0003
+  - - learning_starts
+    - 5000
+  - - monitor_kwargs
+    - dict(info_keywords=('arrived', 'crashed'))
+  - - n_critics
+    - 5
+  - - n_quantiles
+    - 32
+  - - n_timesteps
+    - 300000.0
+  - - policy
+    - MlpPolicy
+  - - policy_kwargs
+    - net_arch:
+      - 256
+      - 256
+  - - prior_scale
+    - 1.0
+  - - tau
+    - 0.005
+  - - train_freq
+    - 1
