@@ -106,7 +106,7 @@ def save_parts(path: Path, data: dict[str, dict[str, np.ndarray]]) -> None:
 
 
 def screen_data(
-    path: Path, states: str, n_train: int, n_test: int, n_shifted: int, model_path: str = "sb3_usdc/data/usdc_intersection.zip"
+    path: Path, states: str, n_train: int, n_test: int, n_shifted: int, model_path: str | Path | None = None
 ) -> dict[str, dict[str, np.ndarray]]:
     """
     The screen's parts, collected once and cached in ``path``: ``train``, ``test`` and every shift of
@@ -117,7 +117,7 @@ def screen_data(
     :param n_train: training episodes (expert: in all; learner: per task)
     :param n_test: held-back ID episodes (expert: in all; learner: per task, and as many in ``id-control``)
     :param n_shifted: episodes of every shift (expert: in all; learner: per task)
-    :param model_path: the learner (a USDC zip)
+    :param model_path: the learner (a USDC zip; default: the shipped model)
     """
     if states not in ("expert", "learner"):
         raise ValueError(f"states must be 'expert' or 'learner', got {states!r}")
@@ -131,9 +131,10 @@ def screen_data(
         }
         data.update({name: expert_episodes(*conditions[name], n_shifted, EXPERT_TEST_SEED) for name in SCREEN_SHIFTS})
     else:
+        from sb3_usdc.__main__ import shipped_model_path
         from sb3_usdc.evaluate import load_model
 
-        model = load_model(model_path, "usdc")
+        model = load_model(str(model_path or shipped_model_path()), "usdc")
         data = {
             "train": learner_episodes(model, {}, 0.0, n_train, TRAIN_SEED),
             "test": learner_episodes(model, {}, 0.0, n_test, ID_SEED),

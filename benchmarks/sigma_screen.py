@@ -42,6 +42,7 @@ from torch import nn
 
 from benchmarks.ood_suite import auroc
 from benchmarks.screen_data import SCREEN_SHIFTS, screen_data, twin_share
+from sb3_usdc.__main__ import shipped_model_path
 from sb3_usdc.common.quantiles import masked_quantile_huber_loss, member_cvar
 from sb3_usdc.common.uncertainty import aleatoric_uncertainty, epistemic_uncertainty
 from sb3_usdc.envs import ENV_ID, register_envs
@@ -50,7 +51,6 @@ from sb3_usdc.usdc import USDC
 
 RETURN_SCALE = 50.0
 CVAR_BETA = 0.25
-SHIPPED = "sb3_usdc/data/usdc_intersection.zip"
 #: ``normalise``: standardise the critic's input ("all"; "attention": all but the presence flags and the task one-hot,
 #: absent vehicle slots kept zero), or only the priors' input ("prior"), with the training split's mean and std;
 #: ``bootstrap_unit``: one mask per transition (E18) or per training episode; ``steps``: None takes ``--steps``
@@ -161,12 +161,14 @@ def episode_interval(
     """
     rng = np.random.default_rng(0)
 
-    def resample(part: dict[str, np.ndarray], x: np.ndarray) -> np.ndarray:
-        episodes = np.unique(part["episode"])
-        steps = [np.flatnonzero(part["episode"] == e) for e in episodes]
-        return x[np.concatenate([steps[k] for k in rng.integers(len(episodes), size=len(episodes))])]
+    def episode_steps(part: dict[str, np.ndarray]) -> list[np.ndarray]:
+        return [np.flatnonzero(part["episode"] == e) for e in np.unique(part["episode"])]
 
-    scores = [auroc(resample(reference, values), resample(shifted, shifted_values)) for _ in range(RESAMPLES)]
+    def resample(steps: list[np.ndarray], x: np.ndarray) -> np.ndarray:
+        return x[np.concatenate([steps[k] for k in rng.integers(len(steps), size=len(steps))])]
+
+    reference_steps, shifted_steps = episode_steps(reference), episode_steps(shifted)
+    scores = [auroc(resample(reference_steps, values), resample(shifted_steps, shifted_values)) for _ in range(RESAMPLES)]
     return [float(np.percentile(scores, 2.5)), float(np.percentile(scores, 97.5))]
 
 
@@ -182,7 +184,7 @@ def fit_and_score(setting: dict[str, Any] | None, data: dict[str, dict[str, np.n
     if kwargs["normalise"] == "prior" and kwargs["prior_scale"] <= 0:
         raise ValueError("normalise='prior' needs prior networks (prior_scale > 0)")
     if setting is None:
-        model = USDC.load(SHIPPED, device="cpu")
+        model = USDC.load(shipped_model_path(), device="cpu")
     else:
         model = USDC(
             kwargs["policy"], gym.make(ENV_ID), n_critics=kwargs["n_critics"], prior_scale=kwargs["prior_scale"],
@@ -355,7 +357,7 @@ def main() -> None:
     th.set_num_threads(1)
     register_envs()
     path = args.data or Path(f"benchmarks/results/sigma_screen_{args.states}.npz")
-    data = screen_data(path, args.states, args.train_episodes, args.test_episodes, args.shifted_episodes, SHIPPED)
+    data = screen_data(path, args.states, args.train_episodes, args.test_episodes, args.shifted_episodes)
     print({name: len(part["obs"]) for name, part in data.items()}, flush=True)
     if "episode" in data["test"]:
         print(

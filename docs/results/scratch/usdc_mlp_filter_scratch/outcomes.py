@@ -1,45 +1,42 @@
-"""Return by outcome per block of training episodes, from monitor files (issue 18 item 1).
+"""Return by outcome per block of training episodes (issue 18 item 1).
 
-    python docs/results/scratch/usdc_mlp_filter_scratch/outcomes.py --every 500 LABEL=MONITOR.csv [LABEL=MONITOR.csv ...]
+    python docs/results/scratch/usdc_mlp_filter_scratch/outcomes.py --every 500 LABEL=RUN_DIR [LABEL=RUN_DIR ...]
 
-Prints, per run and block, the share of each outcome (success / frozen / collision, `sb3_usdc.metrics`' labels from the
-monitor's `arrived` / `crashed` columns) and the mean training return of the episodes with that outcome.
+Prints, per run (a folder of ``*.monitor.csv`` files, read by :func:`sb3_usdc.plots.read_monitor`) and block, the share
+of each outcome (success / frozen / collision) and the mean training return of the episodes with that outcome.
 """
 
 import argparse
+from pathlib import Path
 
-import pandas as pd
+from sb3_usdc.plots import read_monitor
 
 OUTCOMES = ("success", "frozen", "collision")
 
 
-def outcome_table(monitor: str, every: int) -> pd.DataFrame:
-    """One row per block of ``every`` episodes: outcome shares and mean return per outcome."""
-    df = pd.read_csv(monitor, skiprows=1)
-    df["outcome"] = ["success" if a else "collision" if c else "frozen" for a, c in zip(df.arrived, df.crashed, strict=True)]
-    rows = []
-    for start in range(0, len(df), every):
-        block = df.iloc[start : start + every]
-        row = {"episodes": f"{start}-{start + len(block) - 1}"}
+def outcome_table(run_dir: Path, every: int) -> str:
+    """Markdown table, one row per block of ``every`` episodes: share (mean return) of each outcome."""
+    run = read_monitor(run_dir)
+    lines = ["| episodes | " + " | ".join(OUTCOMES) + " |", "|---|" + "---|" * len(OUTCOMES)]
+    for start in range(0, len(run["r"]), every):
+        block = slice(start, min(start + every, len(run["r"])))
+        cells = []
         for name in OUTCOMES:
-            part = block[block.outcome == name]
-            row[name] = f"{len(part) / len(block):.2f} ({part.r.mean():.0f})" if len(part) else "0.00 (-)"
-        rows.append(row)
-    return pd.DataFrame(rows)
+            hit = run[name][block] > 0.5
+            mean = f"{run['r'][block][hit].mean():.0f}" if hit.any() else "-"
+            cells.append(f"{hit.mean():.2f} ({mean})")
+        lines.append(f"| {start}-{block.stop - 1} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("runs", nargs="+", help="LABEL=path/to/0.monitor.csv")
+    parser.add_argument("runs", nargs="+", help="LABEL=RUN_DIR")
     parser.add_argument("--every", type=int, default=500)
     args = parser.parse_args()
     for run in args.runs:
         label, path = run.split("=", 1)
-        print(f"\n{label}: share (mean return) per outcome\n")
-        table = outcome_table(path, args.every)
-        print("| " + " | ".join(table.columns) + " |\n|" + "---|" * len(table.columns))
-        for row in table.itertuples(index=False):
-            print("| " + " | ".join(map(str, row)) + " |")
+        print(f"\n{label}: share (mean return) per outcome\n\n{outcome_table(Path(path), args.every)}")
 
 
 if __name__ == "__main__":
