@@ -34,6 +34,8 @@ def main() -> None:
     parser.add_argument("runs", nargs="+", help="LABEL=RUN_DIR")
     parser.add_argument("--every", type=int, default=500)
     args = parser.parse_args()
+    if bad := [run for run in args.runs if "=" not in run]:
+        parser.error(f"runs must be LABEL=RUN_DIR, got {bad}")
     for run in args.runs:
         label, path = run.split("=", 1)
         print(f"\n{label}: share (mean return) per outcome\n\n{outcome_table(Path(path), args.every)}")
