@@ -4,6 +4,7 @@ from sb3_usdc.safety.callbacks import SafetyFilterCallback, attach_model, find_s
 from sb3_usdc.safety.cvxpy_backend import CvxpyQP
 from sb3_usdc.safety.daqp_backend import DaqpQP
 from sb3_usdc.safety.filter import FilterResult, SafetyFilter, critic_vote, uncertainty_margin
+from sb3_usdc.safety.intervention import InterventionCost, intervention_cost
 from sb3_usdc.safety.qp import ExactQP, ExactSoftQP
 from sb3_usdc.safety.wrapper import HOCBFSafetyFilter, SafetyReport
 from sb3_usdc.scene import Scene
@@ -15,6 +16,7 @@ __all__ = [
     "ExactSoftQP",
     "FilterResult",
     "HOCBFSafetyFilter",
+    "InterventionCost",
     "SafetyFilter",
     "SafetyFilterCallback",
     "SafetyReport",
@@ -22,5 +24,6 @@ __all__ = [
     "attach_model",
     "critic_vote",
     "find_safety_filter",
+    "intervention_cost",
     "uncertainty_margin",
 ]

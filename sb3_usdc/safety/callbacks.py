@@ -8,18 +8,10 @@ import gymnasium as gym
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalCallback, EventCallback
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 
-from sb3_usdc.safety.wrapper import HOCBFSafetyFilter, set_process_default_estimator
+from sb3_usdc.safety.intervention import InterventionCost
+from sb3_usdc.safety.wrapper import HOCBFSafetyFilter, find_safety_filter, set_process_default_estimator
 
 CallbackT = TypeVar("CallbackT", bound=BaseCallback)
-
-
-def find_safety_filter(env: gym.Env) -> HOCBFSafetyFilter | None:
-    """The first :class:`HOCBFSafetyFilter` in the wrapper chain of ``env`` (outermost first), or None."""
-    while isinstance(env, gym.Wrapper):
-        if isinstance(env, HOCBFSafetyFilter):
-            return env
-        env = env.env
-    return None
 
 
 def _innermost_vec_env(env: VecEnv) -> VecEnv:
@@ -33,10 +25,15 @@ def _in_this_process(env: gym.Env | VecEnv) -> bool:
     return not isinstance(env, VecEnv) or isinstance(_innermost_vec_env(env), DummyVecEnv)
 
 
-def _holds_safety_filter(env: gym.Env | VecEnv) -> bool:
+def _holds(env: gym.Env | VecEnv, wrapper_class: type[gym.Wrapper]) -> bool:
+    """Whether ``env`` (or an environment of the ``VecEnv``) is wrapped in ``wrapper_class``."""
     if isinstance(env, VecEnv):
-        return any(env.env_is_wrapped(HOCBFSafetyFilter))
-    return find_safety_filter(env) is not None
+        return any(env.env_is_wrapped(wrapper_class))
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, wrapper_class):
+            return True
+        env = env.env
+    return False
 
 
 def find_callbacks(callback: BaseCallback | list | None, kind: type[CallbackT]) -> list[CallbackT]:
@@ -90,7 +87,15 @@ def check_filter_estimators(model: Any, env: gym.Env | VecEnv | None, callback: 
     :param env: its training environment
     :param callback: the callback(s) passed to ``learn()``
     :raises RuntimeError: naming the fix, where a filter would have no estimator
+    :raises ValueError: where the training env has an :class:`~sb3_usdc.safety.InterventionCost` but the model
+        stores the filter's executed action (``USDC(store_executed_action=True)``): the cost would be credited to an
+        action that did not cause it
     """
+    if env is not None and getattr(model, "store_executed_action", False) and _holds(env, InterventionCost):
+        raise ValueError(
+            "InterventionCost charges the policy's action u_RL for the filter's correction, but this model stores the "
+            "executed action in its replay buffer: use USDC(store_executed_action=False) with InterventionCost"
+        )
     envs = [env, *evaluation_envs(callback)] if env is not None else evaluation_envs(callback)
     missing = sum(filters_without_estimator(e) for e in envs)
     if missing == 0:
@@ -162,7 +167,7 @@ class SafetyFilterCallback(BaseCallback):
 
     def _on_training_start(self) -> None:
         self.n_filters = attach_model(self.training_env, self.model)
-        evaluation = [env for env in evaluation_envs(self.locals.get("callback")) if _holds_safety_filter(env)]
+        evaluation = [env for env in evaluation_envs(self.locals.get("callback")) if _holds(env, HOCBFSafetyFilter)]
         self.n_evaluation_filters = sum(attach_model(env, self.model) for env in evaluation)
         self._copied = [env for env in (self.training_env, *evaluation) if not _in_this_process(env)]
         if self.process_default:

@@ -325,3 +325,12 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
             report[key] = report[key].astype(np.float32)
         self.last_report = SafetyReport(executed_action=out.copy(), filter_time=time.perf_counter() - start, **report)
         return out
+
+
+def find_safety_filter(env: gym.Env) -> HOCBFSafetyFilter | None:
+    """The first :class:`HOCBFSafetyFilter` in the wrapper chain of ``env`` (outermost first), or None."""
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, HOCBFSafetyFilter):
+            return env
+        env = env.env
+    return None
