@@ -61,15 +61,16 @@ def make_test_env(
 def run_episode(model: Any, env: gym.Env, seed: int, task: str) -> EpisodeResult:
     """One deterministic test episode."""
     obs, info = env.reset(seed=seed)
-    total, speeds, done, length = 0.0, [], False, 0
+    total, speeds, done, length, interventions = 0.0, [], False, 0, 0
     while not done:
         action, _ = model.predict(obs, deterministic=True)
         obs, reward, terminated, truncated, info = env.step(action)
         total += float(reward)
         speeds.append(float(info["speed"]))
         length += 1
+        interventions += bool(info.get("safety", {}).get("intervened", False))
         done = terminated or truncated
-    return EpisodeResult(task, episode_outcome(info), total, float(np.mean(speeds)), length, seed)
+    return EpisodeResult(task, episode_outcome(info), total, float(np.mean(speeds)), length, seed, interventions)
 
 
 def evaluate_model(

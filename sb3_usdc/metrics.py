@@ -36,6 +36,8 @@ class EpisodeResult:
     :param mean_speed: mean ego speed over the episode (m/s)
     :param length: number of policy steps
     :param seed: the ``reset`` seed of the episode
+    :param interventions: policy steps at which the safety filter changed the policy's action
+        (``info["safety"]["intervened"]``; 0 without a filter): how much the policy leans on it
     """
 
     task: str
@@ -44,6 +46,7 @@ class EpisodeResult:
     mean_speed: float
     length: int
     seed: int
+    interventions: int = 0
 
     def __post_init__(self) -> None:
         if self.outcome not in OUTCOMES:

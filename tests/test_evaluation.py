@@ -84,6 +84,14 @@ def test_evaluation_is_reproducible(tiny_model):
     assert first == again and first[0].task == "right" and first[0].seed == 3
 
 
+def test_episodes_count_the_filters_interventions(tiny_model):
+    model = USDC.load(tiny_model, buffer_size=1)
+    (unfiltered,) = evaluate_model(model, episodes=1, seed=3, filter_mode="off", tasks=("left",), progress=False)
+    (filtered,) = evaluate_model(model, episodes=1, seed=3, filter_mode="direct", tasks=("left",), progress=False)
+    assert unfiltered.interventions == 0
+    assert 0 < filtered.interventions <= filtered.length
+
+
 def test_evaluate_command_writes_table(tiny_model, tmp_path):
     out = tmp_path / "usdc_direct"
     cmd = [
@@ -108,7 +116,8 @@ def test_evaluate_command_writes_table(tiny_model, tmp_path):
     assert "| LT | Dir-CBF |" in result.stdout and "| MEAN | Dir-CBF |" in result.stdout
     record = json.loads(out.with_suffix(".json").read_text())
     assert record["filter_mode"] == "direct" and record["n_seeds"] == 1
-    assert len(out.with_suffix(".csv").read_text().splitlines()) == 2
+    lines = out.with_suffix(".csv").read_text().splitlines()
+    assert len(lines) == 2 and lines[0].endswith(",seed,interventions")
     merged = subprocess.run(
         [sys.executable, "-m", "sb3_usdc.evaluate", "--table", str(out.with_suffix(".json"))],
         cwd=ROOT,
