@@ -23,13 +23,19 @@ def test_intervention_cost_by_hand():
     assert intervention_cost(np.array([1.0, 1.0]), np.array([-1.0, -1.0]), 1.0) == pytest.approx(8.0)  # the largest
 
 
-def test_reward_is_the_filtered_envs_less_the_cost():
+def twin_envs(weight: float, seed: int) -> tuple[HOCBFSafetyFilter, InterventionCost]:
+    """The same filtered scene twice, reset alike: without and with the cost."""
     plain, charged = (
         HOCBFSafetyFilter(close_env(), mode="direct"),
-        InterventionCost(HOCBFSafetyFilter(close_env(), mode="direct"), 0.5),
+        InterventionCost(HOCBFSafetyFilter(close_env(), mode="direct"), weight),
     )
-    plain.reset(seed=3)
-    charged.reset(seed=3)
+    plain.reset(seed=seed)
+    charged.reset(seed=seed)
+    return plain, charged
+
+
+def test_reward_is_the_filtered_envs_less_the_cost():
+    plain, charged = twin_envs(0.5, seed=3)
     costs = []
     for _ in range(10):
         _, reward, *_ = plain.step(FULL_THROTTLE)
@@ -43,12 +49,7 @@ def test_reward_is_the_filtered_envs_less_the_cost():
 
 
 def test_zero_weight_leaves_the_reward():
-    plain, charged = (
-        HOCBFSafetyFilter(close_env(), mode="direct"),
-        InterventionCost(HOCBFSafetyFilter(close_env(), mode="direct"), 0.0),
-    )
-    plain.reset(seed=0)
-    charged.reset(seed=0)
+    plain, charged = twin_envs(0.0, seed=0)
     _, reward, *_ = plain.step(FULL_THROTTLE)
     _, charged_reward, *_, info = charged.step(FULL_THROTTLE)
     assert charged_reward == reward and info["intervention_cost"] == 0.0
