@@ -43,16 +43,24 @@ SCRIPTED_POLICIES = {
 
 
 def make_test_env(
-    task: str, filter_mode: str, model: Any, env_config: dict | None = None, render_mode: str | None = None
+    task: str,
+    filter_mode: str,
+    model: Any,
+    env_config: dict | None = None,
+    render_mode: str | None = None,
+    filter_config: dict | None = None,
 ) -> gym.Env:
-    """The intersection at the test policy frequency (10 Hz) for one task, behind the safety filter if asked."""
+    """
+    The intersection at the test policy frequency (10 Hz) for one task, behind the safety filter if asked
+    (``filter_config``: keyword arguments of :class:`~sb3_usdc.safety.HOCBFSafetyFilter`, e.g. ``{"vote": False}``).
+    """
     register_envs()
     env = gym.make(ENV_ID, config={"policy_frequency": 10, **(env_config or {}), "task": task}, render_mode=render_mode)
     if filter_mode == "off":
         return env
     from sb3_usdc.safety import HOCBFSafetyFilter, attach_model
 
-    env = HOCBFSafetyFilter(env, mode=filter_mode)
+    env = HOCBFSafetyFilter(env, mode=filter_mode, **(filter_config or {}))
     if filter_mode == "usdc":
         attach_model(env, model)
     return env
@@ -82,17 +90,19 @@ def evaluate_model(
     env_config: dict | None = None,
     progress: bool = True,
     make_policy: Callable[[gym.Env], Any] | None = None,
+    filter_config: dict | None = None,
 ) -> list[EpisodeResult]:
     """
     ``episodes`` test episodes of every task (episode ``i`` reset with ``seed + i``).
 
     :param make_policy: builds the acting policy from each task's environment (a scripted driver bound to it);
         None acts with ``model``
+    :param filter_config: keyword arguments of the safety filter (:func:`make_test_env`)
     """
     results = []
     bar = tqdm(total=episodes * len(tasks), disable=not progress, desc="episodes")
     for task in tasks:
-        env = make_test_env(task, filter_mode, model, env_config)
+        env = make_test_env(task, filter_mode, model, env_config, filter_config=filter_config)
         policy = make_policy(env) if make_policy is not None else model
         for i in range(episodes):
             results.append(run_episode(policy, env, seed + i, task))
@@ -208,6 +218,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
     parser.add_argument("--seed", type=int, default=10_000, help="reset seed of the first episode of every task")
     parser.add_argument("--env-config", type=json.loads, default=None, help="JSON dict of extra env config")
+    parser.add_argument(
+        "--filter-config", type=json.loads, default=None, help='JSON dict of HOCBFSafetyFilter arguments, e.g. {"vote": false}'
+    )
     parser.add_argument("--out", type=Path, default=None, help="output stem for .csv/.json (default: next to the model)")
     parser.add_argument("--table", nargs="+", type=Path, default=None, help="print one table from earlier JSON results")
     parser.add_argument("--no-progress", action="store_true")
@@ -238,6 +251,7 @@ def main(argv: list[str] | None = None) -> None:
             args.env_config,
             not args.no_progress,
             make_policy=driver,
+            filter_config=args.filter_config,
         )
         episodes = {args.policy: results}
         out = args.out or Path(f"{args.policy}_eval_{args.filter_mode}")
@@ -249,7 +263,14 @@ def main(argv: list[str] | None = None) -> None:
         for path in args.models:
             model = load_model(path, args.algo)
             results = evaluate_model(
-                model, args.episodes, args.seed, args.filter_mode, tuple(args.tasks), args.env_config, not args.no_progress
+                model,
+                args.episodes,
+                args.seed,
+                args.filter_mode,
+                tuple(args.tasks),
+                args.env_config,
+                not args.no_progress,
+                filter_config=args.filter_config,
             )
             episodes[path] = results
         out = args.out or Path(args.models[0]).with_suffix("").with_name(
@@ -257,6 +278,8 @@ def main(argv: list[str] | None = None) -> None:
         )
     policy = args.algo if args.policy == "model" else args.policy
     record = evaluation_record(name, episodes, policy, args.filter_mode, args.episodes, args.seed, tuple(args.tasks))
+    if args.filter_config:
+        record["filter_config"] = args.filter_config
     csv_path, json_path = write_results(out, episodes, record)
     print(format_table({name: record["table"]}, {name: record["n_seeds"]}))
     print(f"\nepisodes: {csv_path}\ntable: {json_path}")

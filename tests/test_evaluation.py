@@ -92,6 +92,13 @@ def test_episodes_count_the_filters_interventions(tiny_model):
     assert 0 < filtered.interventions <= filtered.length
 
 
+def test_test_env_takes_the_filters_arguments(tiny_model):
+    model = USDC.load(tiny_model, buffer_size=1)
+    env = evaluate.make_test_env("left", "usdc", model, filter_config={"vote": False})
+    assert env.vote is False and env.mode == "usdc" and env.estimator is not None
+    assert evaluate.make_test_env("left", "usdc", model).vote is True
+
+
 def test_evaluate_command_writes_table(tiny_model, tmp_path):
     out = tmp_path / "usdc_direct"
     cmd = [

@@ -187,6 +187,18 @@ def test_mode_usdc_without_intervention_skips_the_vote():
     assert len(estimator.calls) == 1
 
 
+def test_mode_usdc_without_the_vote_executes_u_cbf_with_the_uncertainty_margin():
+    # every critic prefers u_RL (the vote would execute it), but vote=False keeps the filtered action
+    estimator = FakeEstimator(FULL_THROTTLE, [3, 3, 3], [2, 2, 2], sigma_ju=4.0, percentile=0.3)
+    env = HOCBFSafetyFilter(hard_env(), mode="usdc", estimator=estimator, vote=False, constraints="paper")
+    env.reset()
+    report = env.step(FULL_THROTTLE)[4]["safety"]
+    assert report["executed"] == "cbf" and report["intervened"] and np.isnan(report["vote_share"])
+    np.testing.assert_array_equal(report["executed_action"], report["cbf_action"])
+    assert report["margin"] == pytest.approx(uncertainty_margin(50.0, 0.1, 0.3))  # the margin still grows with p
+    assert len(estimator.calls) == 1
+
+
 def test_mode_usdc_without_estimator_raises():
     env = HOCBFSafetyFilter(close_env(), mode="usdc")
     env.reset()

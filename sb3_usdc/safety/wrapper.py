@@ -161,6 +161,11 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
         ``margin_gain`` 1 the margin goes from ``W(0)`` to ``2 W(0)``) or ``"sigma_ju"`` (sigma_JU in return units,
         the paper's wording; with the calibrated reward sigma_JU is 5-30, which makes ``W`` 5-30 times ``W(0)`` and the
         hard QP infeasible at most steps: ``docs/safety_filter.md``, "Margin W")
+    :param vote: hold the critic vote (E31) in mode ``"usdc"`` (default, the paper's USDC); False executes ``u_CBF``
+        wherever the filter corrected ``u_RL``, keeping the uncertainty margin ``W``: for critics that learnt the
+        value of *asking* for an action behind the filter (``USDC(store_executed_action=False)``, e.g. with
+        :class:`~sb3_usdc.safety.InterventionCost`), whose ``CVaR(s, u_RL)`` is not the value of executing ``u_RL``
+        unfiltered (``docs/safety_filter.md``, "Intervention cost")
     :param filter_kwargs: keyword arguments of :class:`~sb3_usdc.safety.filter.SafetyFilter` (every one of its
         parameters, e.g. ``constraints``, ``path_rows``, ``backend``, ``margin_gain``); see ``docs/safety_filter.md``
     """
@@ -171,6 +176,7 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
         mode: str = "usdc",
         estimator: Estimator | None = None,
         margin_signal: str = "percentile",
+        vote: bool = True,
         **filter_kwargs: Any,
     ):
         super().__init__(env)
@@ -188,6 +194,7 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
         self.mode = mode
         self.estimator = estimator
         self.margin_signal = margin_signal
+        self.vote = bool(vote)
         self.safety_filter = SafetyFilter(**filter_kwargs)
         self._last_obs: Any = None
         self.last_report: SafetyReport | None = None
@@ -285,7 +292,7 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
         vote_share = nan
         # the vote (E31) chooses between u_RL and a u_CBF that satisfies the hard rows; when the QP had to leave them
         # (soft / emergency stages) the filtered action is executed: an infeasible QP never lets u_RL through
-        if cvar_rl is not None and result.intervened and result.stage in VOTING_STAGES:
+        if cvar_rl is not None and self.vote and result.intervened and result.stage in VOTING_STAGES:
             with one_torch_thread():
                 estimate_cbf = estimator.evaluate(self._last_obs, u_cbf[None].astype(np.float32))
             vote_share, use_rl = critic_vote(cvar_rl, np.asarray(estimate_cbf.cvar[0]), percentile)
