@@ -33,10 +33,10 @@ class InterventionCost(gym.Wrapper):
     Wrap it around a :class:`~sb3_usdc.safety.HOCBFSafetyFilter` (outside it: it reads ``info["safety"]``) and
     train a model that stores the **policy's** action in its replay buffer (``USDC(store_executed_action=False)``;
     SAC / DSAC do): the cost is a consequence of asking for ``u_RL``, so it must be learnt as the value of ``u_RL``.
-    With the executed action stored the cost would be credited to an action that did not cause it;
-    :class:`~sb3_usdc.safety.SafetyFilterCallback` refuses that combination. The monitor inside the filter
-    (rl-zoo3's, ``make_vec_env``'s) records the environment's return without the cost; ``info["intervention_cost"]``
-    holds each step's.
+    With the executed action stored the cost would be credited to an action that did not cause it; ``learn()`` of
+    DSAC / USDC refuses that combination (:func:`~sb3_usdc.safety.callbacks.check_filter_estimators`). The monitor
+    inside the filter (rl-zoo3's, ``make_vec_env``'s) records the environment's return without the cost;
+    ``info["intervention_cost"]`` holds each step's.
 
     :param env: an environment wrapped in :class:`~sb3_usdc.safety.HOCBFSafetyFilter`
     :param weight: cost per squared unit of correction of the normalised action (>= 0; 0 leaves the reward as it is)
