@@ -237,42 +237,33 @@ def main(argv: list[str] | None = None) -> None:
         return
     if args.episodes < 1:
         parser.error("--episodes must be >= 1")
-    if args.policy != "model":
-        if args.models or args.filter_mode == "usdc":
-            parser.error(f"--policy {args.policy} takes no zips and filter mode off or direct")
-        label, driver = SCRIPTED_POLICIES[args.policy]
-        name = args.name or (label if args.filter_mode == "off" else f"{label}, filter {args.filter_mode}")
-        results = evaluate_model(
-            None,
+
+    def run(model: Any, make_policy: Callable[[gym.Env], Any] | None = None) -> list[EpisodeResult]:
+        """The test episodes the arguments ask for, acted by ``model`` (or by ``make_policy``'s driver)."""
+        return evaluate_model(
+            model,
             args.episodes,
             args.seed,
             args.filter_mode,
             tuple(args.tasks),
             args.env_config,
             not args.no_progress,
-            make_policy=driver,
+            make_policy=make_policy,
             filter_config=args.filter_config,
         )
-        episodes = {args.policy: results}
+
+    if args.policy != "model":
+        if args.models or args.filter_mode == "usdc":
+            parser.error(f"--policy {args.policy} takes no zips and filter mode off or direct")
+        label, driver = SCRIPTED_POLICIES[args.policy]
+        name = args.name or (label if args.filter_mode == "off" else f"{label}, filter {args.filter_mode}")
+        episodes = {args.policy: run(None, make_policy=driver)}
         out = args.out or Path(f"{args.policy}_eval_{args.filter_mode}")
     elif not args.models:
         parser.error("give model zips to evaluate, or --table JSON files, or --policy expert")
     else:
         name = args.name or f"{args.algo} (filter {args.filter_mode})"
-        episodes = {}
-        for path in args.models:
-            model = load_model(path, args.algo)
-            results = evaluate_model(
-                model,
-                args.episodes,
-                args.seed,
-                args.filter_mode,
-                tuple(args.tasks),
-                args.env_config,
-                not args.no_progress,
-                filter_config=args.filter_config,
-            )
-            episodes[path] = results
+        episodes = {path: run(load_model(path, args.algo)) for path in args.models}
         out = args.out or Path(args.models[0]).with_suffix("").with_name(
             f"{Path(args.models[0]).stem}_eval_{args.filter_mode}"
         )

@@ -197,6 +197,8 @@ def test_mode_usdc_without_the_vote_executes_u_cbf_with_the_uncertainty_margin()
     np.testing.assert_array_equal(report["executed_action"], report["cbf_action"])
     assert report["margin"] == pytest.approx(uncertainty_margin(50.0, 0.1, 0.3))  # the margin still grows with p
     assert len(estimator.calls) == 1
+    with pytest.raises(ValueError, match="vote"):
+        HOCBFSafetyFilter(hard_env(), mode="usdc", vote="no")
 
 
 def test_mode_usdc_without_estimator_raises():

@@ -9,7 +9,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalC
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 
 from sb3_usdc.safety.intervention import InterventionCost
-from sb3_usdc.safety.wrapper import HOCBFSafetyFilter, find_safety_filter, set_process_default_estimator
+from sb3_usdc.safety.wrapper import HOCBFSafetyFilter, find_safety_filter, find_wrapper, set_process_default_estimator
 
 CallbackT = TypeVar("CallbackT", bound=BaseCallback)
 
@@ -29,11 +29,7 @@ def _holds(env: gym.Env | VecEnv, wrapper_class: type[gym.Wrapper]) -> bool:
     """Whether ``env`` (or an environment of the ``VecEnv``) is wrapped in ``wrapper_class``."""
     if isinstance(env, VecEnv):
         return any(env.env_is_wrapped(wrapper_class))
-    while isinstance(env, gym.Wrapper):
-        if isinstance(env, wrapper_class):
-            return True
-        env = env.env
-    return False
+    return find_wrapper(env, wrapper_class) is not None
 
 
 def find_callbacks(callback: BaseCallback | list | None, kind: type[CallbackT]) -> list[CallbackT]:

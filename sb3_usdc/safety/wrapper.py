@@ -7,7 +7,7 @@ import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
-from typing import Any, Protocol
+from typing import Any, Protocol, TypeVar
 
 import gymnasium as gym
 import numpy as np
@@ -194,6 +194,8 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
         self.mode = mode
         self.estimator = estimator
         self.margin_signal = margin_signal
+        if not isinstance(vote, (bool, np.bool_)):
+            raise ValueError(f"vote must be True or False, got {vote!r}")
         self.vote = bool(vote)
         self.safety_filter = SafetyFilter(**filter_kwargs)
         self._last_obs: Any = None
@@ -334,10 +336,18 @@ class HOCBFSafetyFilter(gym.ActionWrapper):
         return out
 
 
-def find_safety_filter(env: gym.Env) -> HOCBFSafetyFilter | None:
-    """The first :class:`HOCBFSafetyFilter` in the wrapper chain of ``env`` (outermost first), or None."""
+WrapperT = TypeVar("WrapperT", bound=gym.Wrapper)
+
+
+def find_wrapper(env: gym.Env, wrapper_class: type[WrapperT]) -> WrapperT | None:
+    """The first ``wrapper_class`` in the wrapper chain of ``env`` (outermost first), or None."""
     while isinstance(env, gym.Wrapper):
-        if isinstance(env, HOCBFSafetyFilter):
+        if isinstance(env, wrapper_class):
             return env
         env = env.env
     return None
+
+
+def find_safety_filter(env: gym.Env) -> HOCBFSafetyFilter | None:
+    """The first :class:`HOCBFSafetyFilter` in the wrapper chain of ``env`` (outermost first), or None."""
+    return find_wrapper(env, HOCBFSafetyFilter)
