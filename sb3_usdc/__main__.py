@@ -6,9 +6,11 @@ batch, ours, not the paper's; ``docs/results/levers/README.md``) on the unsignal
 10 Hz, the HOCBF safety filter in ``usdc`` mode), prints the paper's Table I rows for it beside the paper's own USDC
 row, writes every episode (CSV / JSON) and one GIF per task under ``--out``. Under a minute on one CPU core.
 
-``--train`` trains a USDC model from scratch instead (a short run, ``--steps`` at 5 Hz, the filter in ``usdc`` mode
-wired to the model by :class:`~sb3_usdc.safety.SafetyFilterCallback`), saves it and evaluates that one: a smoke run,
-not a trained agent (``docs/results/`` has real budgets).
+``--train`` trains a USDC model from scratch instead (a short run, ``--steps`` at 5 Hz) with the from-scratch recipe of
+``hyperparams/usdc.yml`` but a smaller network: behind the filter in ``usdc`` mode without the critic vote, wired to
+the model by :class:`~sb3_usdc.safety.SafetyFilterCallback`, with :class:`~sb3_usdc.safety.InterventionCost` and the
+policy's own action stored; saves it and evaluates that one behind the same filter: a smoke run, not a trained agent
+(``docs/results/`` has real budgets; ``docs/results/scratch/README.md``, "Lever (g)", the recipe's).
 """
 
 from __future__ import annotations
@@ -27,10 +29,12 @@ from sb3_usdc import USDC
 from sb3_usdc.envs import ENV_ID, TASKS, register_envs
 from sb3_usdc.evaluate import RenderingError, evaluate_model, make_test_env, record_episode
 from sb3_usdc.metrics import PAPER_TABLE_I, aggregate_seeds, format_table, table_rows, write_results
-from sb3_usdc.safety import HOCBFSafetyFilter, SafetyFilterCallback
+from sb3_usdc.safety import HOCBFSafetyFilter, InterventionCost, SafetyFilterCallback
 
 SHIPPED_MODEL = "usdc_intersection.zip"
 """The shipped model's file name in the package's ``data`` folder."""
+TRAINING_FILTER = {"vote": False}
+"""``--train``'s filter arguments besides ``mode="usdc"`` (the recipe of ``hyperparams/usdc.yml``), at test too."""
 
 
 def shipped_model_path() -> Path:
@@ -42,8 +46,9 @@ def shipped_model_path() -> Path:
 
 
 def train(steps: int, seed: int, out: Path) -> Path:
-    """A short USDC training with the filter in ``usdc`` mode (5 Hz, random tasks); returns the saved zip."""
-    env = HOCBFSafetyFilter(Monitor(gym.make(ENV_ID, config={"task": "random", "policy_frequency": 5})), mode="usdc")
+    """A short USDC training behind the filter with the intervention cost (5 Hz, random tasks); returns the saved zip."""
+    env = Monitor(gym.make(ENV_ID, config={"task": "random", "policy_frequency": 5}))
+    env = InterventionCost(HOCBFSafetyFilter(env, mode="usdc", **TRAINING_FILTER), weight=0.5)
     model = USDC(
         "MlpPolicy",
         env,
@@ -51,6 +56,7 @@ def train(steps: int, seed: int, out: Path) -> Path:
         batch_size=128,
         buffer_size=100_000,
         policy_kwargs=dict(net_arch=[128, 128]),
+        store_executed_action=False,
         seed=seed,
     )
     start = time.perf_counter()
@@ -87,9 +93,10 @@ def main(argv: list[str] | None = None) -> None:
 
     path = train(args.steps, args.seed, args.out) if args.train else (args.model or shipped_model_path())
     model = USDC.load(path, device="cpu", buffer_size=1)
-    print(f"evaluating {path}: {args.episodes} episodes per task, 10 Hz, filter {args.filter_mode}")
+    filter_config = TRAINING_FILTER if args.train else None
+    print(f"evaluating {path}: {args.episodes} episodes per task, 10 Hz, filter {args.filter_mode} {filter_config or ''}")
     start = time.perf_counter()
-    results = evaluate_model(model, args.episodes, seed=10_000, filter_mode=args.filter_mode)
+    results = evaluate_model(model, args.episodes, seed=10_000, filter_mode=args.filter_mode, filter_config=filter_config)
     name = f"ours: USDC ({'trained here, ' + str(args.steps) + ' steps' if args.train else path.name})"
     table = aggregate_seeds([table_rows(results)])
     write_results(args.out / "table", {str(path): results}, {"name": name, "n_seeds": 1, "table": table})
@@ -97,7 +104,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{len(results)} episodes in {(time.perf_counter() - start) / 60:.1f} min; every episode in {args.out}/table.csv")
     if not args.no_gif:
         for task in TASKS:
-            env = make_test_env(task, args.filter_mode, model, render_mode="rgb_array")
+            env = make_test_env(task, args.filter_mode, model, render_mode="rgb_array", filter_config=filter_config)
             gif = args.out / f"episode_{task}.gif"
             try:
                 outcome, executed = record_episode(model, env, seed=10_000, path=gif, every=2)

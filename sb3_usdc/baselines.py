@@ -74,6 +74,24 @@ def hyperparameters(name: str, conf_dir: Path = HYPERPARAMS) -> dict[str, Any]:
     return yaml.safe_load(path.read_text())[ENV_ID]
 
 
+def filter_config(name: str, conf_dir: Path = HYPERPARAMS) -> dict[str, Any]:
+    """
+    The keyword arguments but ``mode`` of the :class:`~sb3_usdc.safety.HOCBFSafetyFilter` in baseline ``name``'s
+    ``env_wrapper`` (``{}`` without one): the filter its models were trained behind, which they are tested behind
+    (``python -m sb3_usdc.table1``; ``python -m sb3_usdc.evaluate --filter-config`` by hand).
+
+    :param name: one of :data:`BASELINES` (``dir-cbf``: the ``usdc`` runs' file)
+    :param conf_dir: folder of the YAML files
+    """
+    wrappers = hyperparameters(name, conf_dir).get("env_wrapper") or []
+    for entry in wrappers if isinstance(wrappers, list) else [wrappers]:
+        if isinstance(entry, dict):
+            for path, kwargs in entry.items():
+                if path.rsplit(".", 1)[-1] == "HOCBFSafetyFilter":
+                    return {key: value for key, value in (kwargs or {}).items() if key != "mode"}
+    return {}
+
+
 def zoo_arguments(name: str, seed: int, steps: int | None, conf_dir: Path = HYPERPARAMS, demonstrations: int = 0) -> list[str]:
     """
     The rl-zoo3 ``train`` arguments that train baseline ``name``.

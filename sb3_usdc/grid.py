@@ -180,12 +180,14 @@ def evaluate_run(run: Run, model: Any, zip_path: Path, method: str, mode: str) -
         return
     settings = run.evaluation
     tasks = tuple(settings["tasks"])
-    results = evaluate_model(model, settings["episodes"], settings["seed"], mode, tasks, progress=False)
+    # behind the filter the model was trained behind (the YAML's HOCBFSafetyFilter arguments, e.g. vote: False)
+    config = baselines.filter_config(run.method, run.conf_dir) if mode != "off" else {}
+    results = evaluate_model(model, settings["episodes"], settings["seed"], mode, tasks, progress=False, filter_config=config)
     name = f"{PAPER_NAMES[method]}, {run.name}"
     algo = BASELINES[method][0]
     model_name = f"{run.name}/{zip_path.relative_to(run.folder)}"  # relative to the runs' folder
     record = evaluation_record(name, {model_name: results}, algo, mode, settings["episodes"], settings["seed"], tasks)
-    write_results(stem, {run.name: results}, {**record, "settings": settings})
+    write_results(stem, {run.name: results}, {**record, "filter_config": config, "settings": settings})
     print(f"{stem}.json: MEAN SR {record['table']['MEAN']['SR'][0]:.1f} %", flush=True)
 
 

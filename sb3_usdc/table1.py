@@ -159,10 +159,12 @@ def summarize(runs: list[Run], out: Path, results: list[dict[str, Any]], command
     lines = [f"# Table I: {len(runs)} training runs (sb3-usdc {__version__})", "", f"`{command}`", ""]
     lines += [
         f"Test: {test['episodes']} episodes per task ({', '.join(test['tasks'])}) at 10 Hz per seed, episode i reset with "
-        f"seed {test['seed']} + i. SR / FR / CR: mean ± std over the seeds; AER / AEV: the seeds' mean of the mean ± std "
-        "over episodes, as the paper's. The paper's rows (3 seeds, 200 episodes per task) print no std over seeds. Our "
-        "AER is on the calibrated reward, not the paper's scale (`docs/environment.md`): the outcome shares and AEV "
-        "compare. Training: the runs table (steps, episodes, success over the last 500 training episodes).",
+        f"seed {test['seed']} + i, behind the filter each model was trained behind (its YAML's `HOCBFSafetyFilter` "
+        "arguments, in the JSON's `filter_config`). SR / FR / CR: mean ± std over the seeds; AER / AEV: the seeds' "
+        "mean of the mean ± std over episodes, as the paper's. The paper's rows (3 seeds, 200 episodes per task) print "
+        "no std over seeds. Our AER is on the calibrated reward, not the paper's scale (`docs/environment.md`): the "
+        "outcome shares and AEV compare. Training: the runs table (steps, episodes, success over the last 500 training "
+        "episodes).",
         "",
     ]
     for protocol in PROTOCOLS:
@@ -186,6 +188,7 @@ def summarize(runs: list[Run], out: Path, results: list[dict[str, Any]], command
                 "models": [record["models"][0] for _, record in done],
                 "algo": BASELINES[method][0],
                 "filter_mode": BASELINES[method][2],
+                "filter_config": done[0][1].get("filter_config", {}),
                 "episodes_per_task": first.evaluation["episodes"],
                 "seed": first.evaluation["seed"],
                 "tasks": first.evaluation["tasks"],

@@ -232,6 +232,25 @@ def test_main_job_evaluates_a_model_and_prints_the_papers_row(tmp_path, capsys):
         main(["--train", "--model", str(tmp_path / "tiny.zip")])
 
 
+def test_main_job_trains_with_the_from_scratch_recipe_and_tests_behind_its_filter(tmp_path, monkeypatch, capsys):
+    import sb3_usdc.__main__ as main_job
+    from sb3_usdc import USDC
+
+    seen = []
+
+    def evaluate_model(model, episodes, **kwargs):
+        seen.append(kwargs)
+        return real(model, episodes, tasks=("right",), **kwargs)
+
+    real = main_job.evaluate_model
+    monkeypatch.setattr(main_job, "evaluate_model", evaluate_model)
+    main_job.main(["--train", "--steps", "40", "--episodes", "1", "--no-gif", "--out", str(tmp_path)])
+    assert seen == [dict(seed=10_000, filter_mode="usdc", filter_config={"vote": False})]
+    assert "trained 40 steps" in capsys.readouterr().out
+    model = USDC.load(tmp_path / "usdc_intersection.zip", buffer_size=1)
+    assert model.num_timesteps == 40 and model.store_executed_action is False
+
+
 def test_shipped_model_loads_and_fits_the_environment():
     import gymnasium as gym
 

@@ -10,7 +10,7 @@ import gymnasium as gym
 import pytest
 
 from sb3_usdc import DSAC, ENV_ID, evaluate, grid, table1
-from sb3_usdc.baselines import BASELINES, PAPER_NAMES, hyperparameters
+from sb3_usdc.baselines import BASELINES, PAPER_NAMES, filter_config, hyperparameters
 from sb3_usdc.grid import pending, run_grid, run_task
 from sb3_usdc.metrics import PAPER_TABLE_I
 from sb3_usdc.table1 import plan_grid
@@ -44,6 +44,29 @@ def test_plan_trains_each_method_once_and_dir_cbf_tests_the_usdc_runs(tmp_path):
     assert pending(only_dir_cbf[0]) == ["train", "eval_direct"]
     assert set(PAPER_NAMES) == set(BASELINES) and set(PAPER_NAMES.values()) == set(PAPER_TABLE_I)
     assert hyperparameters("dir-cbf")["env_wrapper"] == hyperparameters("usdc")["env_wrapper"]
+
+
+def test_each_model_is_tested_behind_the_filter_it_was_trained_behind(tmp_path, monkeypatch):
+    # the shipped YAMLs: usdc's filter without the vote, no filter for the others
+    assert filter_config("usdc") == filter_config("dir-cbf") == {"vote": False}
+    assert filter_config("dsac") == filter_config("usdc-nocbf") == {}
+    conf = tmp_path / "conf"
+    shutil.copytree(ROOT / "hyperparams", conf)
+    path = conf / "usdc.yml"
+    path.write_text(path.read_text().replace("        vote: False\n", "        vote: True\n        margin_gain: 2.0\n", 1))
+    assert filter_config("usdc", conf) == {"vote": True, "margin_gain": 2.0}
+    (run,) = plan_grid(["usdc", "dir-cbf"], [0], ["paper"], tmp_path / "runs", steps=100, conf_dir=conf)
+    seen = []
+
+    def evaluate_model(model, episodes, seed, mode, tasks, progress, filter_config):
+        seen.append((mode, filter_config))
+        raise StopIteration  # what happens after the call is tested by the tiny grids
+
+    monkeypatch.setattr(grid, "evaluate_model", evaluate_model)
+    for method, mode in run.evaluations:
+        with pytest.raises(StopIteration):
+            grid.evaluate_run(run, None, run.folder / "model.zip", method, mode)
+    assert seen == [("usdc", {"vote": True, "margin_gain": 2.0}), ("direct", {"vote": True, "margin_gain": 2.0})]
 
 
 @pytest.mark.parametrize(
