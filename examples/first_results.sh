@@ -7,8 +7,9 @@
 # EPISODES=N sets the test episodes per task (default 200, as in the paper), e.g. for a quick check of the recipe.
 #
 # Budget choices (docs/results/first_100k/README.md says how they were chosen): MlpPolicy [128, 128] for both methods
-# (the AttentionPolicy of hyperparams/ costs 150-220 ms per update here, 4-6x the MLP) and half an update per
-# environment step (train_freq 2, gradient_steps 1); everything else is hyperparams/usdc.yml and dsac.yml.
+# (the AttentionPolicy of dsac.yml costs 150-220 ms per update here, 4-6x the MLP) and half an update per
+# environment step (train_freq 2, gradient_steps 1); everything else is hyperparams/usdc.yml and dsac.yml (since
+# session 15 usdc.yml is the from-scratch recipe: filter without the vote, intervention cost; docs/results/scratch/).
 # Resumable: rl-zoo3 saves a checkpoint every 10k steps; pass -i logs/<algo>/<run>/rl_model_<N>_steps.zip to go on.
 set -euo pipefail
 STEPS=${1:-100000}
@@ -26,15 +27,15 @@ train() {  # $1: baseline name
 latest_zip() {  # $1: algo
   echo "$(ls -d logs/"$1"/sb3_usdc-Intersection-v0_* | sort -t_ -k3 -n | tail -n 1)/sb3_usdc-Intersection-v0.zip"
 }
-evaluate() {  # $1: zip, $2: algo, $3: filter mode, $4: name, $5: output stem
+evaluate() {  # $1: zip, $2: algo, $3: filter mode, $4: name, $5: output stem, $6...: more evaluate arguments
   python -m sb3_usdc.evaluate "$1" --algo "$2" --filter-mode "$3" --name "$4" --out "$OUT/$5_s${SEED}" --episodes "$EPISODES" --no-progress \
-    > "$OUT/$5_s${SEED}.log" 2>&1
+    "${@:6}" > "$OUT/$5_s${SEED}.log" 2>&1
 }
 
 (train dsac && evaluate "$(latest_zip dsac)" dsac off DSAC dsac) &
 train usdc
 usdc_zip=$(latest_zip usdc)
-evaluate "$usdc_zip" usdc usdc USDC usdc &
+evaluate "$usdc_zip" usdc usdc USDC usdc --filter-config '{"vote": false}' &  # the filter of hyperparams/usdc.yml
 evaluate "$usdc_zip" usdc direct Dir-CBF dircbf
 wait
 evaluate "$usdc_zip" usdc off "USDC (filter off at test)" usdc_off

@@ -8,9 +8,13 @@ name           algorithm  configuration                        evaluated with (`
 ``pure-dsac``  DSAC       ``hyperparams/pure_dsac.yml`` (MLP)   ``--algo dsac --filter-mode off``
 ``dsac``       DSAC       ``hyperparams/dsac.yml``              ``--algo dsac --filter-mode off``
 ``usdc-nocbf`` USDC       ``hyperparams/usdc_nocbf.yml``        ``--algo usdc --filter-mode off``
-``usdc``       USDC       ``hyperparams/usdc.yml`` (filter on)  ``--algo usdc --filter-mode usdc``
+``usdc``       USDC       ``hyperparams/usdc.yml`` (filter on)  ``--algo usdc --filter-mode usdc`` (and its filter)
 ``dir-cbf``    USDC       the ``usdc`` runs                     ``--algo usdc --filter-mode direct``
 =============  =========  ===================================  ===========================================
+
+Each model is tested behind the filter it was trained behind (:func:`filter_config`): ``usdc.yml``'s filter holds no
+critic vote (the from-scratch recipe of ``docs/results/scratch/README.md``, "Lever (g)"), so test its models with
+``--filter-config '{"vote": false}'``.
 
 The YAML files are the package's own (:func:`default_conf_dir`: the repository's ``hyperparams/`` from a checkout,
 the copy inside an installed package otherwise), from any current directory; ``--conf-dir`` gives another folder.

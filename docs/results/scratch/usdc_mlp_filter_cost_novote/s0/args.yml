@@ -1,0 +1,102 @@
+!!python/object/apply:collections.OrderedDict
+- - - algo
+    - usdc
+  - - conf_file
+    - /work/runs/s15/wt_g0/hyperparams/usdc.yml
+  - - device
+    - auto
+  - - env
+    - sb3_usdc/Intersection-v0
+  - - env_kwargs
+    - null
+  - - eval_env_kwargs
+    - null
+  - - eval_episodes
+    - 5
+  - - eval_freq
+    - -1
+  - - gym_packages
+    - []
+  - - hyperparams
+    - callback:
+      - sb3_usdc.safety.SafetyFilterCallback
+      - stable_baselines3.common.callbacks.StopTrainingOnMaxEpisodes:
+          max_episodes: 2000
+      env_wrapper:
+      - sb3_usdc.safety.HOCBFSafetyFilter:
+          mode: usdc
+          vote: false
+      - sb3_usdc.safety.InterventionCost:
+          weight: 0.5
+      policy: MlpPolicy
+      policy_kwargs:
+        net_arch:
+        - 256
+        - 256
+      store_executed_action: false
+  - - log_folder
+    - /work/runs/s15/g_s0
+  - - log_interval
+    - -1
+  - - max_total_trials
+    - null
+  - - n_eval_envs
+    - 1
+  - - n_evaluations
+    - null
+  - - n_jobs
+    - 1
+  - - n_startup_trials
+    - 10
+  - - n_timesteps
+    - 200000
+  - - n_trials
+    - 500
+  - - no_optim_plots
+    - false
+  - - num_threads
+    - 1
+  - - optimization_log_path
+    - null
+  - - optimize_hyperparameters
+    - false
+  - - progress
+    - false
+  - - pruner
+    - median
+  - - sampler
+    - tpe
+  - - save_freq
+    - 10000
+  - - save_replay_buffer
+    - false
+  - - seed
+    - 0
+  - - storage
+    - null
+  - - study_name
+    - null
+  - - tensorboard_log
+    - ''
+  - - track
+    - false
+  - - trained_agent
+    - ''
+  - - trial_id
+    - null
+  - - truncate_last_trajectory
+    - true
+  - - uuid
+    - false
+  - - vec_env
+    - dummy
+  - - verbose
+    - 1
+  - - wandb_entity
+    - null
+  - - wandb_group
+    - null
+  - - wandb_project_name
+    - sb3
+  - - wandb_tags
+    - []
