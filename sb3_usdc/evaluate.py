@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -63,6 +64,15 @@ def make_test_env(
     env = HOCBFSafetyFilter(env, mode=filter_mode, **(filter_config or {}))
     if filter_mode == "usdc":
         attach_model(env, model)
+        if env.vote and getattr(model, "store_executed_action", True) is False:
+            warnings.warn(
+                "this model stored its own action u_RL in training, so its critics value requests, and the vote (E31) "
+                "then lets u_RL through unfiltered (hyperparams/usdc.yml's models: 46.7-51.3 % success with the vote, "
+                '91.7 % without, docs/results/scratch/README.md, "Lever (g)"); test it behind the filter it was '
+                "trained behind, e.g. --filter-config '{\"vote\": false}'",
+                UserWarning,
+                stacklevel=2,
+            )
     return env
 
 

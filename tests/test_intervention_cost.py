@@ -101,3 +101,25 @@ def test_learn_stores_the_policy_action_not_the_executed_one():
     executed = np.array([step["executed_action"] for step in recorder.safety])
     np.testing.assert_allclose(stored, rl, atol=1e-6)
     assert np.abs(stored - executed).max() > 0.1  # the filter did correct some of them
+
+
+def test_a_test_env_with_the_vote_warns_for_a_model_that_stored_its_own_action():
+    import warnings
+
+    import gymnasium as gym
+
+    from sb3_usdc.evaluate import make_test_env
+
+    def model(store_executed_action):
+        env = gym.make("sb3_usdc/Intersection-v0")
+        return USDC("MlpPolicy", env, n_critics=2, n_quantiles=4, policy_kwargs=dict(net_arch=[8]), buffer_size=10,
+                    store_executed_action=store_executed_action)  # fmt: skip
+
+    requests = model(False)
+    with pytest.warns(UserWarning, match="vote"):
+        make_test_env("right", "usdc", requests).close()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        make_test_env("right", "usdc", requests, filter_config={"vote": False}).close()
+        make_test_env("right", "direct", requests).close()
+        make_test_env("right", "usdc", model(True)).close()  # executed actions stored: the paper's vote
