@@ -94,7 +94,8 @@ def main(argv: list[str] | None = None) -> None:
     path = train(args.steps, args.seed, args.out) if args.train else (args.model or shipped_model_path())
     model = USDC.load(path, device="cpu", buffer_size=1)
     filter_config = TRAINING_FILTER if args.train else None
-    print(f"evaluating {path}: {args.episodes} episodes per task, 10 Hz, filter {args.filter_mode} {filter_config or ''}")
+    filter_text = f"{args.filter_mode} {filter_config}" if filter_config else args.filter_mode
+    print(f"evaluating {path}: {args.episodes} episodes per task, 10 Hz, filter {filter_text}")
     start = time.perf_counter()
     results = evaluate_model(model, args.episodes, seed=10_000, filter_mode=args.filter_mode, filter_config=filter_config)
     name = f"ours: USDC ({'trained here, ' + str(args.steps) + ' steps' if args.train else path.name})"

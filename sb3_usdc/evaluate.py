@@ -67,9 +67,8 @@ def make_test_env(
         if env.vote and getattr(model, "store_executed_action", True) is False:
             warnings.warn(
                 "this model stored its own action u_RL in training, so its critics value requests, and the vote (E31) "
-                "then lets u_RL through unfiltered (hyperparams/usdc.yml's models: 46.7-51.3 % success with the vote, "
-                '91.7 % without, docs/results/scratch/README.md, "Lever (g)"); test it behind the filter it was '
-                "trained behind, e.g. --filter-config '{\"vote\": false}'",
+                'then lets u_RL through unfiltered (docs/results/scratch/README.md, "Lever (g)"); test it behind the '
+                "filter it was trained behind, e.g. --filter-config '{\"vote\": false}'",
                 UserWarning,
                 stacklevel=2,
             )
